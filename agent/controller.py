@@ -81,8 +81,9 @@ class VehicleController:
             gain = self.zeta
         u, sat_xy, sat_z = thrust.saturate(u_raw, self.t_max_per_mass, self.a_z_max, self.a_xy_cap, self.tilt_max)
         if dt > 0.0 and gain > 0.0:
+            # The clamp is configured as the largest integral *action* (m/s^2), so it means the same for any gain.
             self.integral = consensus.integrate(self.integral, err, dt, u_raw=u_raw, sat_xy=sat_xy, sat_z=sat_z,
-                                                mode=self.anti_windup, limit=self.integral_limit)
+                                                mode=self.anti_windup, limit=self.integral_limit / gain)
         t_spec, phi, theta = thrust.thrust_attitude_from_accel(u, self.psi)
         return Command(
             accel=u, accel_raw=u_raw, q=thrust.quaternion_from_euler(phi, theta, self.psi),

@@ -38,7 +38,7 @@ class Control:
     zeta: float = 0.0  # integral gain zeta, 1/s (0 = second-order protocol, eq. 11)
     rate_hz: float = 50.0  # control loop rate, Hz
     anti_windup: str = "both"  # "none" | "conditional" | "clamp" | "both" (true = "both", false = "none")
-    integral_limit: float = 2.0  # clamp on each axis of the local integrator s_i, m s
+    integral_limit: float = 2.0  # clamp on each axis of the integral action zeta s_i (leader: ki int), m/s^2
     setpoint: str = "attitude"  # "attitude" (SET_ATTITUDE_TARGET, eq. 16) | "accel" (acceleration-only)
     hover_thrust: float = 0.47  # normalised thrust [0, 1] that holds hover (PX4 MPC_THR_HOVER), nominal
     yaw_deg: float = 0.0  # constant yaw setpoint psi, degrees from world x towards y

@@ -85,13 +85,15 @@ def saturate(u: Vec3, t_max_per_mass: float, a_z_max: float, a_xy_cap: float | N
              tilt_max: float | None = None) -> tuple[Vec3, bool, bool]:
     """Section 5.1 / eq. 17: vertical first, horizontal from the thrust left over. Returns (u_sat, sat_xy, sat_z).
 
-    |u_z| <= a_z_max (also > -g: thrust cannot pull down), then ||u_xy|| <= min(eq. 17's a_xy_max, a_xy_cap,
-    tan(tilt_max) (g + u_z)) with its direction kept. tilt_max in radians.
+    |u_z| <= a_z_max (also > -g: thrust cannot pull down, and <= T_max/m - g), then
+    ||u_xy|| <= min(eq. 17's a_xy_max, a_xy_cap, tan(tilt_max) (g + u_z)) with its direction kept.
+    tilt_max in radians.
     """
     uz = u[2]
     lo = max(-a_z_max, -G + 0.05)
-    sat_z = uz > a_z_max or uz < lo
-    uz = min(max(uz, lo), a_z_max)
+    hi = min(a_z_max, t_max_per_mass - G)  # a headroom beyond T_max cannot be flown either
+    sat_z = uz > hi or uz < lo
+    uz = min(max(uz, lo), hi)
     lim = a_xy_max(t_max_per_mass, a_z_max)
     if a_xy_cap is not None:
         lim = min(lim, a_xy_cap)

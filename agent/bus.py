@@ -1,0 +1,314 @@
+"""The agent's view of the network: a small `Bus` interface, a Zenoh implementation and an in-memory one.
+
+Keys (DESIGN.md): `formation/<fleet>/vehicle/<id>/state` | `/status` | `/alive` (liveliness token),
+`formation/<fleet>/cmd`, and `formation/<fleet>/vehicle/<id>/lastcmd`, a queryable through which every
+agent serves the last operator command it acts on, so that an agent started late can join the phase the
+fleet is in (it queries `formation/<fleet>/vehicle/*/lastcmd` at start and adopts the newest answer).
+
+A vehicle hears its neighbourhood, not the fleet: it subscribes only to its parents' state keys and
+liveliness tokens (plus the command key). Zenoh callbacks never block: they append (receive time, bytes)
+to bounded deques (latest-value semantics; the oldest falls off) that the control loop drains each tick.
+"""
+
+from __future__ import annotations
+
+import json
+from collections import deque
+from collections.abc import Callable, Iterable
+from typing import Protocol
+
+from agent.clock import Clock
+
+INBOX = 8  # samples kept per parent between two ticks: only the newest valid one is used
+CMD_INBOX = 64
+
+
+def state_key(fleet: str, vid: int | str) -> str:
+    return f"formation/{fleet}/vehicle/{vid}/state"
+
+
+def status_key(fleet: str, vid: int | str) -> str:
+    return f"formation/{fleet}/vehicle/{vid}/status"
+
+
+def alive_key(fleet: str, vid: int | str) -> str:
+    return f"formation/{fleet}/vehicle/{vid}/alive"
+
+
+def lastcmd_key(fleet: str, vid: int | str) -> str:
+    return f"formation/{fleet}/vehicle/{vid}/lastcmd"
+
+
+def cmd_key(fleet: str) -> str:
+    return f"formation/{fleet}/cmd"
+
+
+def vid_from_key(key: str) -> int | None:
+    """formation/<fleet>/vehicle/<id>/... -> id (None if not a vehicle key)."""
+    parts = key.split("/")
+    try:
+        return int(parts[parts.index("vehicle") + 1])
+    except (ValueError, IndexError):
+        return None
+
+
+class Bus(Protocol):
+    """What an agent needs from the network. Every method is non-blocking."""
+
+    def publish_state(self, data: bytes) -> None: ...
+
+    def publish_status(self, data: bytes) -> None: ...
+
+    def drain_states(self) -> list[tuple[int, float, bytes]]:
+        """(parent id, receive run time, payload) received since the last call, oldest first."""
+        ...
+
+    def drain_liveliness(self) -> list[tuple[int, bool]]:
+        """(parent id, alive) token events since the last call."""
+        ...
+
+    def drain_commands(self) -> list[bytes]: ...
+
+    def set_last_command(self, data: bytes | None) -> None:
+        """What this agent's lastcmd queryable answers from now on."""
+        ...
+
+    def request_last_commands(self) -> None:
+        """Ask the fleet for its last commands; answers arrive through `drain_last_commands`."""
+        ...
+
+    def drain_last_commands(self) -> tuple[list[bytes], bool]:
+        """(answers so far, finished) of the last request."""
+        ...
+
+    def close(self) -> None: ...
+
+
+# ------------------------------------------------------------------------------------------------- Zenoh
+
+
+def zenoh_config(network=None, config_file: str | None = None):
+    """A zenoh.Config: the `--zenoh` JSON5 file as is, else the scenario's [network] section (or its safe
+    defaults: peer, listen tcp/127.0.0.1:0, multicast scouting on "lo"). Never the library's stock config,
+    which listens on every interface."""
+    import zenoh
+
+    if config_file:
+        return zenoh.Config.from_file(config_file)
+    if network is None:
+        from agent.scenario import Network
+
+        network = Network()
+    c = zenoh.Config()
+    c.insert_json5("mode", json.dumps(network.mode))
+    c.insert_json5("listen/endpoints", json.dumps(list(network.listen)))
+    c.insert_json5("connect/endpoints", json.dumps(list(network.connect)))
+    c.insert_json5("scouting/multicast/enabled", "true" if network.multicast else "false")
+    if network.multicast:
+        c.insert_json5("scouting/multicast/interface", json.dumps(network.multicast_interface))
+    return c
+
+
+class ZenohBus:
+    """The Bus on an open zenoh.Session (the caller owns the session: `with zenoh.open(cfg) as s:`)."""
+
+    def __init__(self, session, fleet: str, vid: int, parents: Iterable[int], clock: Clock):
+        import zenoh
+
+        self._z = zenoh
+        self.s = session
+        self.fleet = fleet
+        self.vid = vid
+        self.clock = clock
+        self.parents = tuple(parents)
+        self._states: deque[tuple[int, float, bytes]] = deque(maxlen=INBOX * max(1, len(self.parents)))
+        self._alive: deque[tuple[int, bool]] = deque(maxlen=256)
+        self._cmds: deque[bytes] = deque(maxlen=CMD_INBOX)
+        self._last_cmd: bytes | None = None
+        self._query = None
+        self._query_replies: list[bytes] = []
+        self._query_done = True
+        cc = zenoh.CongestionControl
+        # State: DROP (a late sample is worthless; never stall the loop), express (no batching delay).
+        self.pub_state = session.declare_publisher(state_key(fleet, vid), congestion_control=cc.DROP,
+                                                   express=True, priority=zenoh.Priority.REAL_TIME)
+        self.pub_status = session.declare_publisher(status_key(fleet, vid), congestion_control=cc.DROP)
+        self.token = session.liveliness().declare_token(alive_key(fleet, vid))
+        self.subs = []
+        for p in self.parents:
+            self.subs.append(session.declare_subscriber(state_key(fleet, p), self._on_state_cb(p)))
+            self.subs.append(session.liveliness().declare_subscriber(alive_key(fleet, p), self._on_alive,
+                                                                     history=True))
+        self.subs.append(session.declare_subscriber(cmd_key(fleet), self._on_cmd))
+        self.queryable = session.declare_queryable(lastcmd_key(fleet, vid), self._on_query)
+
+    # Callbacks run on Zenoh's threads: only take bytes and append (deque.append is atomic under the GIL).
+    def _on_state_cb(self, parent: int) -> Callable:
+        states, clock = self._states, self.clock
+
+        def cb(sample) -> None:
+            states.append((parent, clock.now(), sample.payload.to_bytes()))
+
+        return cb
+
+    def _on_alive(self, sample) -> None:
+        vid = vid_from_key(str(sample.key_expr))
+        if vid is not None:
+            self._alive.append((vid, sample.kind == self._z.SampleKind.PUT))
+
+    def _on_cmd(self, sample) -> None:
+        self._cmds.append(sample.payload.to_bytes())
+
+    def _on_query(self, query) -> None:
+        data = self._last_cmd
+        if data is not None:
+            query.reply(lastcmd_key(self.fleet, self.vid), data)
+
+    def publish_state(self, data: bytes) -> None:
+        self.pub_state.put(data)
+
+    def publish_status(self, data: bytes) -> None:
+        self.pub_status.put(data)
+
+    @staticmethod
+    def _drain(q: deque) -> list:
+        out = []
+        try:
+            while True:
+                out.append(q.popleft())
+        except IndexError:
+            return out
+
+    def drain_states(self):
+        return self._drain(self._states)
+
+    def drain_liveliness(self):
+        return self._drain(self._alive)
+
+    def drain_commands(self):
+        return self._drain(self._cmds)
+
+    def set_last_command(self, data: bytes | None) -> None:
+        self._last_cmd = data
+
+    def request_last_commands(self, timeout_s: float = 0.5) -> None:
+        self._query_replies = []
+        self._query_done = False
+        self._query = self.s.get(f"formation/{self.fleet}/vehicle/*/lastcmd",
+                                 self._z.handlers.FifoChannel(64), timeout=timeout_s)
+
+    def drain_last_commands(self) -> tuple[list[bytes], bool]:
+        if self._query is not None and not self._query_done:
+            while True:
+                try:
+                    r = self._query.try_recv()
+                except self._z.ZError:  # channel closed: the get has finished
+                    self._query_done = True
+                    self._query = None
+                    break
+                if r is None:
+                    break
+                if r.ok is not None and vid_from_key(str(r.ok.key_expr)) != self.vid:
+                    self._query_replies.append(r.ok.payload.to_bytes())
+        return list(self._query_replies), self._query_done
+
+    def close(self) -> None:
+        """Undeclare everything (the session itself is closed by its `with` block)."""
+        for x in [*self.subs, self.queryable, self.token, self.pub_state, self.pub_status]:
+            try:
+                x.undeclare()
+            except Exception:  # already closed with the session
+                pass
+        self.subs = []
+
+
+# ------------------------------------------------------------------------------------------------ memory
+
+
+class MemoryHub:
+    """An in-process stand-in for a Zenoh fleet: routes bytes between MemoryBus instances synchronously.
+
+    `taps` see every state and status put (the launcher's recorder in `--inproc` mode):
+    `hub.taps.append(lambda key, data: ...)`.
+    """
+
+    def __init__(self, fleet: str, clock: Clock):
+        self.fleet = fleet
+        self.clock = clock
+        self.buses: dict[int, MemoryBus] = {}
+        self.taps: list[Callable[[str, bytes], None]] = []
+
+    def bus(self, vid: int, parents: Iterable[int]) -> MemoryBus:
+        b = MemoryBus(self, vid, tuple(parents))
+        for other in self.buses.values():  # others' parents that are this one see its token appear
+            if vid in other.parents:
+                other._alive.append((vid, True))
+        self.buses[vid] = b
+        for p in b.parents:  # liveliness history, as Zenoh's history=True gives
+            if p in self.buses:
+                b._alive.append((p, True))
+        return b
+
+    def publish_command(self, data: bytes) -> None:
+        """What `formation cmd` does on a real network."""
+        for b in self.buses.values():
+            b._cmds.append(data)
+
+    def _put(self, key: str, src: int, data: bytes) -> None:
+        for tap in self.taps:
+            tap(key, data)
+        if key.endswith("/state"):
+            now = self.clock.now()
+            for b in self.buses.values():
+                if src in b.parents:
+                    b._states.append((src, now, data))
+
+    def _leave(self, vid: int) -> None:
+        self.buses.pop(vid, None)
+        for b in self.buses.values():
+            if vid in b.parents:
+                b._alive.append((vid, False))
+
+
+class MemoryBus:
+    """The Bus interface over a MemoryHub: same semantics as ZenohBus, delivery at once, no threads."""
+
+    def __init__(self, hub: MemoryHub, vid: int, parents: tuple[int, ...]):
+        self.hub = hub
+        self.vid = vid
+        self.parents = parents
+        self.fleet = hub.fleet
+        self._states: deque[tuple[int, float, bytes]] = deque(maxlen=INBOX * max(1, len(parents)))
+        self._alive: deque[tuple[int, bool]] = deque(maxlen=256)
+        self._cmds: deque[bytes] = deque(maxlen=CMD_INBOX)
+        self._last_cmd: bytes | None = None
+        self._replies: list[bytes] = []
+        self.closed = False
+
+    def publish_state(self, data: bytes) -> None:
+        if not self.closed:
+            self.hub._put(state_key(self.fleet, self.vid), self.vid, data)
+
+    def publish_status(self, data: bytes) -> None:
+        if not self.closed:
+            self.hub._put(status_key(self.fleet, self.vid), self.vid, data)
+
+    drain_states = ZenohBus.drain_states
+    drain_liveliness = ZenohBus.drain_liveliness
+    drain_commands = ZenohBus.drain_commands
+    _drain = ZenohBus._drain
+
+    def set_last_command(self, data: bytes | None) -> None:
+        self._last_cmd = data
+
+    def request_last_commands(self, timeout_s: float = 0.5) -> None:
+        self._replies = [b._last_cmd for b in self.hub.buses.values()
+                         if b is not self and b._last_cmd is not None]
+
+    def drain_last_commands(self) -> tuple[list[bytes], bool]:
+        return list(self._replies), True
+
+    def close(self) -> None:
+        if not self.closed:
+            self.closed = True
+            self.hub._leave(self.vid)

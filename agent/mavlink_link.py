@@ -1,0 +1,331 @@
+"""The agent's MAVLink link to its autopilot (PX4 or formation-sim): the one place that converts frames.
+
+Frames: the agent's world is ENU (x east, y north, z up), bodies FLU; MAVLink is local NED, bodies FRD.
+  NED = (north, east, down) = (y, x, -z) of ENU; p_world = origin + enu(local_ned), where `origin` is the
+  world position of the autopilot's local NED origin (scenario `vehicles.origin`). Attitudes:
+  q_ned_frd = q_ned<-enu * q_enu_flu * q_flu<-frd (so yaw_ned = 90 deg - yaw_enu, pitch changes sign).
+
+Protocol, as an onboard computer talks to PX4 (see /work/shared/notes/PX4-MAVLINK.md):
+- HEARTBEAT as MAV_TYPE_ONBOARD_CONTROLLER every second; the autopilot is the first sender of a
+  HEARTBEAT with autopilot != INVALID (its sysid/compid are then the targets).
+- SET_MESSAGE_INTERVAL for LOCAL_POSITION_NED and ATTITUDE_QUATERNION at >= 50 Hz once it is seen.
+- Commands (COMMAND_LONG) never block: `command()` records them, `poll()` retransmits every 0.5 s (run
+  clock) up to 5 times until a COMMAND_ACK; results land in `results[cmd] = (result, t)` (-1 = timeout).
+- Setpoints: SET_ATTITUDE_TARGET (q body FRD -> NED, normalised thrust, body rates ignored) or
+  SET_POSITION_TARGET_LOCAL_NED acceleration only (type_mask 0xC3F, NED, without gravity). A non-finite
+  or out-of-range setpoint is refused (returns False, counted in `refused`) and never sent.
+- No autopilot HEARTBEAT for > 1.5 s (run clock) -> `failsafe` = "autopilot_lost"; the agent stops
+  commanding until it comes back.
+"""
+
+from __future__ import annotations
+
+import math
+
+from pymavlink.dialects.v20 import common as mav
+
+Vec3 = tuple[float, float, float]
+Quat = tuple[float, float, float, float]
+
+# PX4 custom modes as (main, sub) small integers (DO_SET_MODE param2/param3).
+OFFBOARD = (6, 0)
+AUTO_TAKEOFF = (4, 2)
+AUTO_LOITER = (4, 3)
+AUTO_LAND = (4, 6)
+MODE_NAMES = {(1, 0): "MANUAL", (2, 0): "ALTCTL", (3, 0): "POSCTL", (5, 0): "ACRO", (6, 0): "OFFBOARD",
+              (7, 0): "STABILIZED", (4, 1): "AUTO.READY", (4, 2): "AUTO.TAKEOFF", (4, 3): "AUTO.LOITER",
+              (4, 4): "AUTO.MISSION", (4, 5): "AUTO.RTL", (4, 6): "AUTO.LAND"}
+
+LANDED_UNDEFINED, LANDED_ON_GROUND, LANDED_IN_AIR, LANDED_TAKEOFF, LANDED_LANDING = 0, 1, 2, 3, 4
+
+ACK_TIMEOUT_S = 0.5
+ACK_TRIES = 5
+TIMEOUT = -1  # our result code: no COMMAND_ACK after ACK_TRIES
+ACCEL_LIMIT_MPS2 = 50.0  # refuse acceleration setpoints beyond this (a bug, not a command)
+ATT_MASK_IGNORE_RATES = 1 | 2 | 4
+ACCEL_ONLY_MASK = 0xC3F
+
+_S = math.sqrt(0.5)
+Q_NED_ENU: Quat = (0.0, _S, _S, 0.0)  # rotates ENU coordinates into NED (180 deg about (1, 1, 0)/sqrt 2)
+Q_FLU_FRD: Quat = (0.0, 1.0, 0.0, 0.0)  # FRD body coordinates into FLU (180 deg about x)
+
+
+def enu_to_ned(v: Vec3) -> Vec3:
+    return (v[1], v[0], -v[2])
+
+
+ned_to_enu = enu_to_ned  # the swap is its own inverse
+
+
+def q_mul(a: Quat, b: Quat) -> Quat:
+    aw, ax, ay, az = a
+    bw, bx, by, bz = b
+    return (aw * bw - ax * bx - ay * by - az * bz,
+            aw * bx + ax * bw + ay * bz - az * by,
+            aw * by - ax * bz + ay * bw + az * bx,
+            aw * bz + ax * by - ay * bx + az * bw)
+
+
+def q_conj(q: Quat) -> Quat:
+    return (q[0], -q[1], -q[2], -q[3])
+
+
+def q_enu_flu_to_ned_frd(q: Quat) -> Quat:
+    """Attitude body FLU -> world ENU  to  body FRD -> local NED (w >= 0)."""
+    r = q_mul(q_mul(Q_NED_ENU, q), Q_FLU_FRD)
+    return r if r[0] >= 0.0 else (-r[0], -r[1], -r[2], -r[3])
+
+
+def q_ned_frd_to_enu_flu(q: Quat) -> Quat:
+    r = q_mul(q_mul(q_conj(Q_NED_ENU), q), q_conj(Q_FLU_FRD))
+    return r if r[0] >= 0.0 else (-r[0], -r[1], -r[2], -r[3])
+
+
+def yaw_enu_from_q(q: Quat) -> float:
+    """Heading of body x from world x towards y, rad (ZYX yaw of an ENU/FLU quaternion)."""
+    w, x, y, z = q
+    return math.atan2(2.0 * (w * z + x * y), 1.0 - 2.0 * (y * y + z * z))
+
+
+def _finite(*xs: float) -> bool:
+    return all(math.isfinite(x) for x in xs)
+
+
+class _Writer:
+    """The file-like object pymavlink writes packed messages to."""
+
+    def __init__(self, transport):
+        self.transport = transport
+
+    def write(self, data: bytes) -> None:
+        self.transport.send(bytes(data))
+
+
+class MavlinkLink:
+    """Telemetry in (world ENU), commands and setpoints out. Call `poll(now)` once per tick."""
+
+    def __init__(self, transport, clock, *, sysid: int, origin: Vec3 = (0.0, 0.0, 0.0),
+                 compid: int = mav.MAV_COMP_ID_ONBOARD_COMPUTER, telemetry_hz: float = 50.0,
+                 heartbeat_timeout_s: float = 1.5):
+        self.transport = transport
+        self.clock = clock
+        self.origin = origin
+        self.mav = mav.MAVLink(_Writer(transport), srcSystem=sysid, srcComponent=compid)
+        self.mav.robust_parsing = True
+        self.telemetry_hz = max(50.0, telemetry_hz)
+        self.heartbeat_timeout_s = heartbeat_timeout_s
+        self.t_start = clock.now()
+        self.target_system = 0  # 0 = broadcast until the autopilot is seen
+        self.target_component = 0
+        self.autopilot_seen = False
+        self.last_hb_t: float | None = None
+        self._next_hb_t = -math.inf
+        # Telemetry, world ENU / FLU; None until received.
+        self.p_world: Vec3 | None = None
+        self.v_world: Vec3 | None = None
+        self.t_pos: float | None = None
+        self.q_world: Quat | None = None
+        self.t_att: float | None = None
+        self.armed = False
+        self.main_mode = 0
+        self.sub_mode = 0
+        self.landed_state = LANDED_UNDEFINED
+        self.failsafe: str | None = None
+        # Commands.
+        self._pending: dict[int, list] = {}  # cmd -> [params, first_t, last_t, tries]
+        self.results: dict[int, tuple[int, float]] = {}
+        self.refused = 0
+        self.sent_setpoints = 0
+        self.rx_messages = 0
+        self.rx_errors = 0
+
+    # ------------------------------------------------------------------------------------- receiving
+
+    def poll(self, now: float) -> None:
+        """Read everything pending, send the heartbeat when due, retransmit unanswered commands."""
+        for chunk in self.transport.recv():
+            try:
+                msgs = self.mav.parse_buffer(chunk)
+            except Exception:  # pymavlink raises on CRC/format problems even when robust
+                self.rx_errors += 1
+                continue
+            for m in msgs or ():
+                self._handle(m, now)
+        if now >= self._next_hb_t:
+            self._next_hb_t = now + 1.0
+            self.mav.heartbeat_send(mav.MAV_TYPE_ONBOARD_CONTROLLER, mav.MAV_AUTOPILOT_INVALID, 0, 0,
+                                    mav.MAV_STATE_ACTIVE)
+        for cmd, pend in list(self._pending.items()):
+            params, _first, last, tries = pend
+            if now - last >= ACK_TIMEOUT_S:
+                if tries >= ACK_TRIES:
+                    del self._pending[cmd]
+                    self.results[cmd] = (TIMEOUT, now)
+                else:
+                    pend[2], pend[3] = now, tries + 1
+                    self._send_command(cmd, params, confirmation=tries)
+        if self.autopilot_seen and self.last_hb_t is not None:
+            lost = now - self.last_hb_t > self.heartbeat_timeout_s
+            if lost and self.failsafe is None:
+                self.failsafe = "autopilot_lost"
+            elif not lost and self.failsafe == "autopilot_lost":
+                self.failsafe = None
+
+    def _handle(self, m, now: float) -> None:
+        mid = m.get_msgId()
+        if mid == mav.MAVLINK_MSG_ID_BAD_DATA:
+            self.rx_errors += 1
+            return
+        self.rx_messages += 1
+        if mid == mav.MAVLINK_MSG_ID_HEARTBEAT:
+            if m.autopilot == mav.MAV_AUTOPILOT_INVALID or m.type == mav.MAV_TYPE_GCS:
+                return  # a GCS or another companion, not our autopilot
+            src_sys, src_comp = m.get_srcSystem(), m.get_srcComponent()
+            if not self.autopilot_seen:
+                self.autopilot_seen = True
+                self.target_system, self.target_component = src_sys, src_comp
+                self.request_telemetry(now)
+            elif src_sys != self.target_system:
+                return
+            self.last_hb_t = now
+            cm = m.custom_mode
+            self.main_mode, self.sub_mode = (cm >> 16) & 0xFF, (cm >> 24) & 0xFF
+            self.armed = bool(m.base_mode & mav.MAV_MODE_FLAG_SAFETY_ARMED)
+            return
+        if self.autopilot_seen and m.get_srcSystem() != self.target_system:
+            return
+        if mid == mav.MAVLINK_MSG_ID_LOCAL_POSITION_NED:
+            if _finite(m.x, m.y, m.z, m.vx, m.vy, m.vz):
+                o = self.origin
+                self.p_world = (o[0] + m.y, o[1] + m.x, o[2] - m.z)
+                self.v_world = (m.vy, m.vx, -m.vz)
+                self.t_pos = now
+        elif mid == mav.MAVLINK_MSG_ID_ATTITUDE_QUATERNION:
+            q = (m.q1, m.q2, m.q3, m.q4)
+            if _finite(*q):
+                self.q_world = q_ned_frd_to_enu_flu(q)
+                self.t_att = now
+        elif mid == mav.MAVLINK_MSG_ID_EXTENDED_SYS_STATE:
+            self.landed_state = m.landed_state
+        elif mid == mav.MAVLINK_MSG_ID_COMMAND_ACK:
+            if m.result == mav.MAV_RESULT_IN_PROGRESS:
+                if m.command in self._pending:
+                    self._pending[m.command][2] = now  # still working: do not retransmit yet
+                return
+            if m.command in self._pending:
+                del self._pending[m.command]
+                self.results[m.command] = (m.result, now)
+
+    # ------------------------------------------------------------------------------------- state
+
+    def connected(self, now: float) -> bool:
+        return self.last_hb_t is not None and now - self.last_hb_t <= self.heartbeat_timeout_s
+
+    def telemetry_ok(self, now: float, max_age_s: float = 0.2) -> bool:
+        """Autopilot connected and position + attitude younger than max_age_s: the agent is `ready`."""
+        return (self.connected(now) and self.t_pos is not None and now - self.t_pos <= max_age_s
+                and self.t_att is not None and now - self.t_att <= max_age_s)
+
+    @property
+    def mode(self) -> tuple[int, int]:
+        return (self.main_mode, self.sub_mode if self.main_mode == 4 else 0)
+
+    @property
+    def mode_name(self) -> str:
+        if not self.autopilot_seen:
+            return "none"
+        return MODE_NAMES.get(self.mode, f"{self.main_mode}.{self.sub_mode}")
+
+    @property
+    def in_air(self) -> bool:
+        return self.landed_state in (LANDED_IN_AIR, LANDED_TAKEOFF, LANDED_LANDING)
+
+    def yaw_enu(self) -> float:
+        return yaw_enu_from_q(self.q_world) if self.q_world is not None else 0.0
+
+    # ------------------------------------------------------------------------------------- commands
+
+    def _send_command(self, cmd: int, params, confirmation: int = 0) -> None:
+        self.mav.command_long_send(self.target_system, self.target_component, cmd, confirmation, *params)
+
+    def command(self, cmd: int, params=(0.0,) * 7, now: float | None = None) -> None:
+        """Send COMMAND_LONG `cmd` now and keep retransmitting until acknowledged (see `results`)."""
+        now = self.clock.now() if now is None else now
+        params = tuple(float(x) for x in params) + (0.0,) * (7 - len(params))
+        self.results.pop(cmd, None)
+        self._pending[cmd] = [params, now, now, 1]
+        self._send_command(cmd, params)
+
+    def pending(self, cmd: int) -> bool:
+        return cmd in self._pending
+
+    def result(self, cmd: int) -> int | None:
+        """MAV_RESULT of the last `cmd` (TIMEOUT = -1), None while waiting or never sent."""
+        r = self.results.get(cmd)
+        return None if r is None else r[0]
+
+    def request_telemetry(self, now: float) -> None:
+        interval_us = 1e6 / self.telemetry_hz
+        # Two SET_MESSAGE_INTERVALs would share one command id in `_pending`: send the first one plain.
+        self._send_command(mav.MAV_CMD_SET_MESSAGE_INTERVAL, (mav.MAVLINK_MSG_ID_ATTITUDE_QUATERNION,
+                                                              interval_us, 0, 0, 0, 0, 0))
+        self.command(mav.MAV_CMD_SET_MESSAGE_INTERVAL,
+                     (mav.MAVLINK_MSG_ID_LOCAL_POSITION_NED, interval_us, 0, 0, 0, 0, 0), now)
+
+    def arm(self, now: float | None = None) -> None:
+        self.command(mav.MAV_CMD_COMPONENT_ARM_DISARM, (1.0,), now)
+
+    def disarm(self, now: float | None = None) -> None:
+        self.command(mav.MAV_CMD_COMPONENT_ARM_DISARM, (0.0,), now)
+
+    def set_mode(self, mode: tuple[int, int], now: float | None = None) -> None:
+        base = mav.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED | (mav.MAV_MODE_FLAG_SAFETY_ARMED if self.armed else 0)
+        self.command(mav.MAV_CMD_DO_SET_MODE, (base, mode[0], mode[1]), now)
+
+    def takeoff(self, altitude_m: float, now: float | None = None) -> None:
+        """NAV_TAKEOFF. PX4 reads param7 as AMSL; NaN means MIS_TAKEOFF_ALT, which we set first."""
+        self.mav.param_set_send(self.target_system, self.target_component, b"MIS_TAKEOFF_ALT",
+                                float(altitude_m), mav.MAV_PARAM_TYPE_REAL32)
+        nan = math.nan
+        self.command(mav.MAV_CMD_NAV_TAKEOFF, (nan, 0.0, 0.0, nan, nan, nan, nan), now)
+
+    def land(self, now: float | None = None) -> None:
+        nan = math.nan
+        self.command(mav.MAV_CMD_NAV_LAND, (0.0, 0.0, 0.0, nan, nan, nan, nan), now)
+
+    # ------------------------------------------------------------------------------------- setpoints
+
+    def _time_boot_ms(self, now: float) -> int:
+        return int(max(0.0, now - self.t_start) * 1e3) & 0xFFFFFFFF
+
+    def send_attitude(self, q_enu_flu: Quat, thrust: float, now: float) -> bool:
+        """SET_ATTITUDE_TARGET from a body FLU -> world ENU quaternion and a normalised thrust [0, 1]."""
+        if not (_finite(*q_enu_flu) and _finite(thrust)) or not 0.0 <= thrust <= 1.0:
+            self.refused += 1
+            return False
+        n = math.sqrt(sum(x * x for x in q_enu_flu))
+        if abs(n - 1.0) > 0.01:
+            self.refused += 1
+            return False
+        q = q_enu_flu_to_ned_frd(tuple(x / n for x in q_enu_flu))
+        self.mav.set_attitude_target_send(self._time_boot_ms(now), self.target_system, self.target_component,
+                                          ATT_MASK_IGNORE_RATES, q, 0.0, 0.0, 0.0, thrust)
+        self.sent_setpoints += 1
+        return True
+
+    def send_accel(self, a_enu: Vec3, now: float) -> bool:
+        """SET_POSITION_TARGET_LOCAL_NED, acceleration only (kinematic, without gravity), world ENU in."""
+        if not _finite(*a_enu) or max(abs(a_enu[0]), abs(a_enu[1]), abs(a_enu[2])) > ACCEL_LIMIT_MPS2:
+            self.refused += 1
+            return False
+        an, ae, ad = enu_to_ned(a_enu)
+        self.mav.set_position_target_local_ned_send(
+            self._time_boot_ms(now), self.target_system, self.target_component, mav.MAV_FRAME_LOCAL_NED,
+            ACCEL_ONLY_MASK, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, an, ae, ad, 0.0, 0.0)
+        self.sent_setpoints += 1
+        return True
+
+    def close(self) -> None:
+        close = getattr(self.transport, "close", None)
+        if close is not None:
+            close()

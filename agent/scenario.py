@@ -194,6 +194,12 @@ class Scenario:
 
 def load_scenario(path: str | Path, overrides: list[str] | tuple[str, ...] = ()) -> Scenario:
     """Read, override (`a.b=value`, TOML values) and validate a scenario file."""
+    return build_scenario(load_raw(path, overrides), str(path))
+
+
+def load_raw(path: str | Path, overrides: list[str] | tuple[str, ...] = ()) -> dict:
+    """The file's TOML table with the overrides applied, not yet validated (the launcher writes it out as the
+    run's effective scenario, so every process of a run reads exactly the same file)."""
     p = Path(path)
     try:
         text = p.read_text(encoding="utf-8")
@@ -201,17 +207,21 @@ def load_scenario(path: str | Path, overrides: list[str] | tuple[str, ...] = ())
         raise ScenarioError(f"{p}: no such file") from None
     except (OSError, UnicodeDecodeError) as exc:
         raise ScenarioError(f"{p}: cannot read: {exc}") from None
-    return parse_scenario(text, str(p), overrides)
+    return _raw(text, str(p), overrides)
 
 
 def parse_scenario(text: str, source: str = "<scenario>", overrides=()) -> Scenario:
+    return build_scenario(_raw(text, source, overrides), source)
+
+
+def _raw(text: str, source: str, overrides) -> dict:
     try:
         raw = tomllib.loads(text)
     except tomllib.TOMLDecodeError as exc:
         raise ScenarioError(f"{source}: not valid TOML: {exc}") from None
     for item in overrides:
         apply_override(raw, item, source)
-    return _build(raw, source)
+    return raw
 
 
 def apply_override(raw: dict, item: str, source: str) -> None:
@@ -371,7 +381,8 @@ class _Reader:
             raise self.fail(unknown[0], "unknown key")
 
 
-def _build(raw: dict, source: str) -> Scenario:
+def build_scenario(raw: dict, source: str) -> Scenario:
+    """Validate a raw TOML table into a Scenario."""
     top = _Reader(raw, "", source)
     name = top.string("name", required=True)
     fleet = top.string("fleet", default="demo")

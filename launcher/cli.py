@@ -22,6 +22,18 @@ def cmd_check(args) -> int:
     return 0 if result["configured"]["converges"] else 1
 
 
+def cmd_report(args) -> int:
+    from launcher.report import cli_report
+
+    return cli_report(args)
+
+
+def cmd_plot(args) -> int:
+    from launcher.plots import cli_plot
+
+    return cli_plot(args)
+
+
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="formation", description="Distributed multirotor formation control.")
     sub = p.add_subparsers(dest="command", required=True)
@@ -30,6 +42,16 @@ def build_parser() -> argparse.ArgumentParser:
     c.add_argument("--json", action="store_true", help="print the analysis as one JSON object")
     c.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="override a scenario key")
     c.set_defaults(func=cmd_check)
+    r = sub.add_parser("report", help="recompute DIR/report.json from DIR/log.mcap + DIR/scenario.toml and print it")
+    r.add_argument("dir", help="run directory")
+    r.add_argument("--no-write", action="store_true", help="print only, leave DIR/report.json as it is")
+    r.set_defaults(func=cmd_report)
+    pl = sub.add_parser("plot", help="regenerate DIR/plots/*.png; with DIR_B, overlay the two runs")
+    pl.add_argument("dir", help="run directory")
+    pl.add_argument("other", nargs="?", default=None, metavar="DIR_B", help="a second run to overlay")
+    pl.add_argument("--out", default=None, help="output folder (default DIR/plots, or DIR/plots/vs-<DIR_B> "
+                    "when overlaying)")
+    pl.set_defaults(func=cmd_plot)
     return p
 
 

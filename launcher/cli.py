@@ -34,6 +34,14 @@ def cmd_plot(args) -> int:
     return cli_plot(args)
 
 
+def cmd_launch(args) -> int:
+    from launcher.launch import LaunchOptions, run_launch
+
+    return run_launch(LaunchOptions(
+        scenario=args.scenario, out=args.out, speed=args.speed, inproc=args.inproc, overrides=tuple(args.set),
+        force=args.force, overwrite=args.overwrite, port_offset=args.port_offset, quiet=args.quiet))
+
+
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="formation", description="Distributed multirotor formation control.")
     sub = p.add_subparsers(dest="command", required=True)
@@ -42,6 +50,21 @@ def build_parser() -> argparse.ArgumentParser:
     c.add_argument("--json", action="store_true", help="print the analysis as one JSON object")
     c.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="override a scenario key")
     c.set_defaults(func=cmd_check)
+    la = sub.add_parser("launch", help="fly a scenario on this machine: take-off, formation, landing; log, "
+                        "report and plots in DIR")
+    la.add_argument("scenario")
+    la.add_argument("--out", metavar="DIR", help="run folder (default runs/<name>-<date>-<time>)")
+    la.add_argument("--speed", type=float, default=1.0, help="run-clock speed factor for every process (1 = real "
+                    "time)")
+    la.add_argument("--inproc", action="store_true", help="every agent and simulator in this process, lockstep, "
+                    "deterministic, faster than real time")
+    la.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="override a scenario key, "
+                    "e.g. control.zeta=0")
+    la.add_argument("--force", action="store_true", help="fly even when formation check says it cannot converge")
+    la.add_argument("--overwrite", action="store_true", help="reuse a non-empty --out folder")
+    la.add_argument("--port-offset", type=int, default=0, help="shift every MAVLink UDP port (runs side by side)")
+    la.add_argument("--quiet", action="store_true", help="no live view")
+    la.set_defaults(func=cmd_launch)
     r = sub.add_parser("report", help="recompute DIR/report.json from DIR/log.mcap + DIR/scenario.toml and print it")
     r.add_argument("dir", help="run directory")
     r.add_argument("--no-write", action="store_true", help="print only, leave DIR/report.json as it is")

@@ -1,0 +1,240 @@
+"""`formation launch`: fly a whole scenario on this machine and leave log, report and figures in DIR.
+
+Multi-process (default): one `formation-sim` per physical vehicle, one `formation-agent` per vehicle, and the
+recorder, all on the shared run clock (epoch + speed handed to each child); the launcher itself only starts
+processes and sends the operator's broadcasts, as a person with `formation cmd` would. `--inproc` runs the
+same agents and physics in one process in lockstep (see launcher/inproc.py).
+"""
+
+from __future__ import annotations
+
+import os
+import signal
+import sys
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import tomli_w
+
+from agent.scenario import Scenario, ScenarioError, build_scenario, load_raw
+from launcher.check import analyse, explain
+from launcher.sequence import RunAborted, Sequencer, Timeline
+from launcher.supervise import Supervisor, tail
+
+AGENT_PORT_BASE = 14540  # PX4 SITL convention: the offboard client of instance n listens on 14540 + n
+SIM_PORT_BASE = 14580  # ... and PX4 instance n binds 14580 + n
+
+
+@dataclass(frozen=True)
+class LaunchOptions:
+    scenario: str
+    out: str | None = None
+    speed: float = 1.0
+    inproc: bool = False
+    overrides: tuple[str, ...] = ()
+    force: bool = False
+    overwrite: bool = False
+    port_offset: int = 0  # shifts every MAVLink port (two runs side by side)
+    quiet: bool = False
+    extra_agent_args: tuple[str, ...] = field(default_factory=tuple)
+
+
+class LaunchError(RuntimeError):
+    """Refused before anything started (exit 2)."""
+
+
+def prepare(opts: LaunchOptions) -> tuple[Scenario, Path]:
+    """Validate, check convergence, create DIR and write DIR/scenario.toml. Nothing is started or overwritten
+    when this fails."""
+    raw = load_raw(opts.scenario, opts.overrides)
+    sc = build_scenario(raw, opts.scenario)
+    _check_sim_sections(raw, opts.scenario, sc)
+    result = analyse(sc)
+    if not result["configured"]["converges"] and not opts.force:
+        reasons = "; ".join(explain(sc, result)) or "the configured gains do not converge"
+        raise LaunchError(f"{opts.scenario}: refusing to fly: {reasons} (formation check explains; --force flies "
+                          "anyway)")
+    if not opts.speed > 0 or opts.speed > 50:
+        raise LaunchError(f"--speed must be in (0, 50], got {opts.speed:g}")
+    out = Path(opts.out) if opts.out else Path("runs") / f"{sc.name}-{time.strftime('%Y%m%d-%H%M%S')}"
+    if out.exists() and any(out.iterdir()) and not opts.overwrite:
+        raise LaunchError(f"{out}: output folder exists and is not empty (choose another --out, or --overwrite)")
+    out.mkdir(parents=True, exist_ok=True)
+    (out / "scenario.toml").write_text(tomli_w.dumps(raw), encoding="utf-8")
+    return sc, out
+
+
+def _check_sim_sections(raw: dict, source: str, sc: Scenario) -> None:
+    """The simulator reads [sim] and the vehicles' model/disturbance itself; check them before starting."""
+    try:
+        from sim.config import load_vehicle_config
+    except ImportError:  # the simulator is optional on a companion computer
+        return
+    import tempfile
+
+    with tempfile.NamedTemporaryFile("w", suffix=".toml", delete=False) as f:
+        f.write(tomli_w.dumps(raw))
+        tmp = f.name
+    try:
+        for v in sc.vehicles:
+            if v.role != "virtual":
+                try:
+                    load_vehicle_config(tmp, v.id)
+                except Exception as exc:  # the sim's own one-line error
+                    raise ScenarioError(str(exc).replace(tmp, source)) from None
+    finally:
+        os.unlink(tmp)
+
+
+# ------------------------------------------------------------------------------------------ multi-process
+
+
+class MultiProcessFleet:
+    """FleetIO over real processes: children on the run clock, an Operator session for status and commands."""
+
+    def __init__(self, sc: Scenario, out: Path, opts: LaunchOptions, sup: Supervisor):
+        from agent.clock import RunClock
+        from launcher.operator import Operator
+
+        self.sc, self.out, self.opts, self.sup = sc, out, opts, sup
+        self.epoch = time.time()
+        self.clock = RunClock(opts.speed, self.epoch)
+        self.operator = Operator(sc.fleet, self.clock, sc.network)
+        self.children_by_role: dict[str, list] = {"recorder": [], "sim": [], "agent": []}
+
+    def start_processes(self) -> None:
+        py = sys.executable
+        scen = str(self.out / "scenario.toml")
+        env = {"FORMATION_EPOCH": repr(self.epoch), "FORMATION_SPEED": repr(self.opts.speed),
+               "PYTHONUNBUFFERED": "1"}
+        clock_args = ["--epoch", repr(self.epoch), "--speed", repr(self.opts.speed)]
+        self.children_by_role["recorder"].append(self.sup.spawn(
+            "recorder", [py, "-m", "launcher.recorder", "--fleet", self.sc.fleet, "--out",
+                         str(self.out / "log.mcap"), "--scenario", scen] + clock_args, env))
+        off = self.opts.port_offset
+        for v in self.sc.vehicles:
+            n = v.id - 1
+            if v.role != "virtual":
+                self.children_by_role["sim"].append(self.sup.spawn(
+                    f"sim-{v.id}", [py, "-m", "sim.main", "--scenario", scen, "--id", str(v.id),
+                                    "--bind", f"127.0.0.1:{SIM_PORT_BASE + n + off}",
+                                    "--remote", f"127.0.0.1:{AGENT_PORT_BASE + n + off}"] + clock_args, env))
+            mav = v.mavlink or f"udpin:127.0.0.1:{AGENT_PORT_BASE + n + off}"
+            argv = [py, "-m", "agent.main", "--scenario", scen, "--id", str(v.id)] + clock_args
+            if v.role != "virtual":
+                argv += ["--mavlink", mav]
+            self.children_by_role["agent"].append(self.sup.spawn(f"agent-{v.id}", argv + list(
+                self.opts.extra_agent_args), env))
+
+    # FleetIO
+    def now(self) -> float:
+        return self.clock.now()
+
+    def advance(self, dt_s: float) -> None:
+        time.sleep(dt_s / self.opts.speed)
+
+    def snapshot(self):
+        return self.operator.snapshot()
+
+    def send(self, cmd: str, **fields):
+        return self.operator.send(cmd, **fields)
+
+    def resend(self, command) -> None:
+        self.operator.resend(command)
+
+    def problems(self) -> list[str]:
+        out = []
+        for c in self.sup.exited():
+            out.append(f"{c.name} exited with status {c.popen.returncode}: {tail(c.log_path, 1) or 'no output'}"
+                       f" (log: {c.log_path})")
+        return out
+
+    def stop(self) -> None:
+        """Agents first (they are landed: they just exit), then the sims, the recorder last so it logs all."""
+        self.sup.stop(self.children_by_role["agent"])
+        self.sup.stop(self.children_by_role["sim"])
+        self.sup.stop(self.children_by_role["recorder"], int_s=5.0)
+        self.operator.close()
+
+
+# ------------------------------------------------------------------------------------------ the command
+
+
+def run_launch(opts: LaunchOptions) -> int:
+    try:
+        sc, out = prepare(opts)
+    except LaunchError as exc:
+        print(f"formation: error: {exc}", file=sys.stderr)
+        return 2
+    view = make_view(sc, quiet=opts.quiet)
+    view.line(f"run {sc.name} -> {out} ({'in-process lockstep' if opts.inproc else 'multi-process'}, "
+              f"speed {opts.speed:g}x)")
+    if opts.inproc:
+        from launcher.inproc import run_inproc
+
+        try:
+            timeline = run_inproc(sc, out, opts, view)
+        except RunAborted as exc:
+            view.close()
+            print(f"formation: error: {exc}", file=sys.stderr)
+            return 1
+        return finish(sc, out, timeline, view)
+    sup = Supervisor(out / "logs")
+    fleet = None
+    seq = None
+    prev_int = signal.getsignal(signal.SIGINT)
+
+    def on_sigint(signum, frame):
+        if seq is not None and not seq.interrupted:
+            seq.interrupted = True  # land first, then stop
+            view.line("interrupted: landing the fleet (Ctrl-C again to stop at once)")
+        else:
+            raise KeyboardInterrupt
+
+    try:
+        fleet = MultiProcessFleet(sc, out, opts, sup)
+        fleet.start_processes()
+        seq = Sequencer(sc, fleet, on_tick=view.update_fn(fleet))
+        signal.signal(signal.SIGINT, on_sigint)
+        signal.signal(signal.SIGTERM, on_sigint)
+        timeline = seq.run()
+    except RunAborted as exc:
+        view.close()
+        print(f"formation: error: {exc}", file=sys.stderr)
+        return 1
+    except KeyboardInterrupt:
+        view.close()
+        print("formation: stopped", file=sys.stderr)
+        return 130
+    finally:
+        signal.signal(signal.SIGINT, prev_int)
+        signal.signal(signal.SIGTERM, signal.SIG_DFL)
+        if fleet is not None:
+            fleet.stop()
+        sup.stop()
+    return finish(sc, out, timeline, view)
+
+
+def finish(sc: Scenario, out: Path, timeline: Timeline, view) -> int:
+    view.close()
+    from launcher.plots import make_plots
+    from launcher.report import write_report
+
+    report = write_report(out)
+    make_plots(out)
+    fe = report.get("formation_error_m", {})
+    print(f"formation error final {fe.get('final', float('nan')):.3f} m (rms {fe.get('rms', float('nan')):.3f}, "
+          f"max {fe.get('max', float('nan')):.3f}); convergence {report.get('convergence_time_s')} s")
+    for vid, v in sorted(report.get("vehicles", {}).items(), key=lambda kv: int(kv[0])):
+        print(f"  vehicle {vid}: tracking {v.get('tracking_error_final_m', float('nan')):.3f} m, altitude "
+              f"{v.get('altitude_error_final_m', float('nan')):.3f} m, saturated "
+              f"{100 * v.get('saturated_fraction', 0.0):.1f} %, failsafe {v.get('failsafe')}")
+    print(f"log {out / 'log.mcap'}  report {out / 'report.json'}  plots {out / 'plots'}")
+    return 0
+
+
+def make_view(sc: Scenario, quiet: bool = False):
+    from launcher.liveview import LiveView
+
+    return LiveView(sc, quiet=quiet)

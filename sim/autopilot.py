@@ -1,0 +1,239 @@
+"""SimAutopilot: one simulated vehicle (physics + PX4-like flight control + modes + MAVLink), no sockets.
+
+This is the in-process API the launcher's lockstep `--inproc` mode builds on, and what `formation-sim`
+wraps with a UDP transport and a real-time loop:
+
+    ap = SimAutopilot(config, transport, clock)   # transport: send(bytes), recv() -> list[bytes]
+    ap.advance(t_s)                               # run up to run time t_s (clock seconds)
+    ap.truth                                      # true world-frame (ENU) state, for logging
+
+`advance` first handles every datagram the transport has pending (stamped with the physics time at
+which it is handled), then steps physics at the physics rate, the attitude loop at the attitude rate
+and the commander + outer loop + telemetry at the position rate, until the next step would pass t_s.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, replace
+
+from sim.attitude_control import AttitudeController, AttitudeGains, q_to_euler
+from sim.commander import Commander, Params
+from sim.config import SimConfig
+from sim.frames import enu_to_ned, ned_to_enu, q_ned_frd_to_enu_flu, yaw_enu_to_ned
+from sim.link import Link
+from sim.params import OBL_ACT_LAND, ParamTable
+from sim.physics import QuadPlant
+from sim.position_control import (
+    HoverThrustEstimator,
+    PositionController,
+    PositionGains,
+    attitude_from_thrust,
+    thrust_from_accel,
+)
+from sim.rate_control import RateController, RateGains
+from sim.telemetry import Telemetry
+
+
+@dataclass(frozen=True)
+class Truth:
+    """True state, world ENU / body FLU, SI. q is body FLU -> ENU, w first."""
+
+    t_s: float
+    position_m: tuple[float, float, float]
+    velocity_m_s: tuple[float, float, float]
+    q: tuple[float, float, float, float]
+    body_rates_rad_s: tuple[float, float, float]  # FLU
+    armed: bool
+    mode: str
+    landed: bool
+    failsafe: bool
+    thrust_n: float
+    motor_rad_s: tuple[float, float, float, float]
+
+
+class SimAutopilot:
+    def __init__(self, config: SimConfig, transport, clock, *, gcs_transport=None):
+        self.cfg = config
+        self.clock = clock
+        s = config.settings
+        self.dt = 1.0 / s.physics_rate_hz
+        self.n_att = max(1, round(s.physics_rate_hz / s.attitude_rate_hz))
+        self.n_pos = max(1, round(s.physics_rate_hz / s.position_rate_hz))
+        self.dt_pos = self.n_pos * self.dt
+        self.t0_s = clock.now()
+        self.step_index = 0
+        start_ned = enu_to_ned(config.start_enu_m)
+        self.origin_ned = enu_to_ned(config.origin_enu_m)
+        self.plant = QuadPlant(config.model, config.disturbance, *start_ned,
+                               yaw_rad=yaw_enu_to_ned(math.radians(config.start_yaw_deg)))
+        self.rate = RateController(RateGains(), self.dt)
+        self.att = AttitudeController(AttitudeGains())
+        self.pos_gains = PositionGains()
+        self.pos = PositionController(self.pos_gains)
+        self.params = ParamTable(config)
+        self.hte = HoverThrustEstimator(s.mpc_thr_hover)
+        self.commander = Commander(self._commander_params(), self.t0_s,
+                                   start_ned[2] - self.origin_ned[2])
+        self.links = [Link(transport, config.vehicle_id, 1, s.telemetry_rate_hz)]
+        if gcs_transport is not None:
+            self.links.append(Link(gcs_transport, config.vehicle_id, 1, s.telemetry_rate_hz))
+        self.telemetry = Telemetry(self)
+        # Inner-loop targets (NED / FRD), written by the outer loop, read every step.
+        self.q_sp = (self.plant.qw, self.plant.qx, self.plant.qy, self.plant.qz)
+        self.thrust_sp = 0.0
+        self.yaw_rate_ff = 0.0
+        self.rates_direct = None  # body-rate setpoint that bypasses the attitude loop
+        self.rsp = (0.0, 0.0, 0.0)
+        self.motors_on = False
+        self.thrust_limited = False
+        self.rejected_setpoints = 0
+        self.handler_errors = 0
+        self.last_reject_reason = ""
+
+    # ------------------------------------------------------------------------------ public API
+    @property
+    def t_s(self) -> float:
+        """Physics time (run clock seconds)."""
+        return self.t0_s + self.step_index * self.dt
+
+    def advance(self, t_s: float) -> None:
+        """Handle pending MAVLink input, then simulate up to run time t_s."""
+        for link in self.links:
+            for msg in link.receive():
+                self.telemetry.handle(link, msg)
+        last = math.floor((t_s - self.t0_s) / self.dt + 1e-9)
+        plant = self.plant
+        rate = self.rate
+        dt = self.dt
+        n_att, n_pos = self.n_att, self.n_pos
+        k = self.step_index
+        while k < last:
+            if k % n_pos == 0:
+                self.step_index = k
+                self._outer()
+            if not self.motors_on:
+                if plant.resting():
+                    # Nothing can move: jump to the next outer tick instead of stepping no-ops.
+                    k = min(last, (k // n_pos + 1) * n_pos)
+                    continue
+                plant.step(0.0, 0.0, 0.0, 0.0, dt)
+                k += 1
+                continue
+            if k % n_att == 0 and self.rates_direct is None:
+                q = (plant.qw, plant.qx, plant.qy, plant.qz)
+                self.rsp = self.att.update(q, self.q_sp, self.yaw_rate_ff)
+            rsp = self.rsp
+            c1, c2, c3, c4 = rate.update(self.thrust_sp, rsp[0], rsp[1], rsp[2], plant.wx, plant.wy, plant.wz,
+                                         self.commander.landed)
+            plant.step(c1, c2, c3, c4, dt)
+            k += 1
+        self.step_index = k
+
+    @property
+    def truth(self) -> Truth:
+        p = self.plant
+        return Truth(
+            t_s=self.t_s,
+            position_m=ned_to_enu((p.pn, p.pe, p.pd)),
+            velocity_m_s=ned_to_enu((p.vn, p.ve, p.vd)),
+            q=q_ned_frd_to_enu_flu((p.qw, p.qx, p.qy, p.qz)),
+            body_rates_rad_s=(p.wx, -p.wy, -p.wz),
+            armed=self.commander.armed,
+            mode=self.mode_name,
+            landed=self.commander.landed,
+            failsafe=self.commander.failsafe,
+            thrust_n=p.thrust_n,
+            motor_rad_s=(p.w1, p.w2, p.w3, p.w4),
+        )
+
+    @property
+    def mode_name(self) -> str:
+        from sim.commander import MODE_NAMES
+        return MODE_NAMES.get(self.commander.mode, str(self.commander.mode))
+
+    # ------------------------------------------------------------------------------ local frame
+    def local_position(self):
+        p, o = self.plant, self.origin_ned
+        return (p.pn - o[0], p.pe - o[1], p.pd - o[2])
+
+    def local_velocity(self):
+        p = self.plant
+        return (p.vn, p.ve, p.vd)
+
+    def yaw(self) -> float:
+        p = self.plant
+        return math.atan2(2.0 * (p.qw * p.qz + p.qx * p.qy), 1.0 - 2.0 * (p.qy * p.qy + p.qz * p.qz))
+
+    def euler(self):
+        p = self.plant
+        return q_to_euler((p.qw, p.qx, p.qy, p.qz))
+
+    # ------------------------------------------------------------------------------ parameters
+    def _commander_params(self) -> Params:
+        pt = self.params
+        return Params(
+            of_loss_timeout_s=pt.get("COM_OF_LOSS_T"), of_loss_land=pt.get("COM_OBL_RC_ACT") == OBL_ACT_LAND,
+            takeoff_alt_m=pt.get("MIS_TAKEOFF_ALT"), disarm_land_s=pt.get("COM_DISARM_LAND"),
+            disarm_preflight_s=pt.get("COM_DISARM_PRFLT"), takeoff_speed_m_s=pt.get("MPC_TKO_SPEED"),
+            land_speed_m_s=pt.get("MPC_LAND_SPEED"))
+
+    def params_changed(self, name: str) -> None:
+        self.commander.p = self._commander_params()
+        if name == "MPC_THR_HOVER":
+            self.hte.hover = self.params.get("MPC_THR_HOVER")
+        if name == "MPC_TILTMAX_AIR":
+            self.pos_gains = replace(self.pos_gains)  # tilt is read from the table each tick
+
+    # ------------------------------------------------------------------------------ outer loop
+    def _outer(self) -> None:
+        t = self.t_s
+        com = self.commander
+        pos = self.local_position()
+        yaw = self.yaw()
+        com.tick(t, pos, yaw, self.plant.on_ground)
+        self.telemetry.flush_statustext()
+        req = com.request(pos, yaw)
+        self.rates_direct = None
+        self.yaw_rate_ff = 0.0
+        if req.kind in ("off", "idle"):
+            self.motors_on = False
+            self.thrust_sp = 0.0
+            self.rate.reset()
+            self.pos.reset()
+        elif req.kind == "attitude":
+            self.motors_on = True
+            sp = req.att
+            self.thrust_sp = sp.thrust
+            self.pos.reset()
+            if sp.q is None:
+                self.rates_direct = sp.body_rates
+                self.rsp = sp.body_rates
+            else:
+                self.q_sp = sp.q
+                if sp.body_rates is not None:
+                    self.yaw_rate_ff = sp.body_rates[2]
+        else:
+            self.motors_on = True
+            self._local(req, pos)
+        self.telemetry.tick(t)
+
+    def _local(self, req, pos) -> None:
+        p = self.plant
+        vel = (p.vn, p.ve, p.vd)
+        acc_meas = (p.acc_n, p.acc_e, p.acc_d)
+        acc = self.pos.update(pos, vel, acc_meas, req.pos, req.vel, req.acc, self.dt_pos,
+                              saturated=self.thrust_limited, vel_limits=req.vel_limits)
+        use_hte = self.params.get("MPC_USE_HTE") != 0
+        if use_hte and not self.commander.landed:
+            # Measured: the vertical share of the collective actually commanded, and the acceleration.
+            r22 = 1.0 - 2.0 * (p.qx * p.qx + p.qy * p.qy)
+            self.hte.update(self.thrust_sp * r22, p.acc_d, self.dt_pos)
+        hover = self.hte.hover if use_hte else self.params.get("MPC_THR_HOVER")
+        tilt = math.radians(self.params.get("MPC_TILTMAX_AIR"))
+        (tx, ty, tz), self.thrust_limited = thrust_from_accel(acc[0], acc[1], acc[2], hover, tilt,
+                                                              self.pos_gains)
+        yaw = req.yaw if req.yaw == req.yaw else self.yaw()
+        self.q_sp, self.thrust_sp = attitude_from_thrust(tx, ty, tz, yaw)
+        if req.yaw_rate == req.yaw_rate:
+            self.yaw_rate_ff = req.yaw_rate

@@ -1,0 +1,91 @@
+"""One MAVLink 2 link: parser, sequence numbers and the telemetry stream schedule, over a transport.
+
+A transport is any object with `send(data: bytes) -> None` and `recv() -> list[bytes]` (non-blocking:
+every datagram pending). The UDP process passes a socket wrapper; the launcher's lockstep mode passes
+in-memory queues. Imports `pymavlink.dialects.v20.common` directly: `mavutil` costs 200-300 ms of
+start-up and drags in numpy.
+"""
+
+from __future__ import annotations
+
+from pymavlink.dialects.v20 import common as mavlink
+
+# Default stream rates (Hz) on the offboard link; LOCAL_POSITION_NED and ATTITUDE_QUATERNION follow
+# [sim].telemetry_rate_hz. Every message id here can also be set with SET_MESSAGE_INTERVAL.
+DEFAULT_RATES_HZ = {
+    mavlink.MAVLINK_MSG_ID_HEARTBEAT: 1.0,
+    mavlink.MAVLINK_MSG_ID_LOCAL_POSITION_NED: 50.0,
+    mavlink.MAVLINK_MSG_ID_ATTITUDE_QUATERNION: 50.0,
+    mavlink.MAVLINK_MSG_ID_ATTITUDE: 10.0,
+    mavlink.MAVLINK_MSG_ID_GLOBAL_POSITION_INT: 10.0,
+    mavlink.MAVLINK_MSG_ID_EXTENDED_SYS_STATE: 5.0,
+    mavlink.MAVLINK_MSG_ID_SYS_STATUS: 2.0,
+    mavlink.MAVLINK_MSG_ID_HOME_POSITION: 0.5,
+}
+STREAMABLE = set(DEFAULT_RATES_HZ)
+
+
+class Link:
+    def __init__(self, transport, system_id: int, component_id: int = 1, telemetry_rate_hz: float = 50.0):
+        self.transport = transport
+        self.mav = mavlink.MAVLink(None, srcSystem=system_id, srcComponent=component_id)
+        self.mav.robust_parsing = True
+        rates = dict(DEFAULT_RATES_HZ)
+        rates[mavlink.MAVLINK_MSG_ID_LOCAL_POSITION_NED] = telemetry_rate_hz
+        rates[mavlink.MAVLINK_MSG_ID_ATTITUDE_QUATERNION] = telemetry_rate_hz
+        self.default_interval_s = {mid: 1.0 / hz for mid, hz in rates.items()}
+        self.interval_s: dict[int, float] = dict(self.default_interval_s)
+        self.next_due_s: dict[int, float] = {}
+        self.sent = 0
+        self.received = 0
+        self.bad = 0
+
+    def send(self, msg) -> None:
+        mav = self.mav
+        buf = msg.pack(mav)
+        mav.seq = (mav.seq + 1) & 0xFF
+        self.transport.send(buf)
+        self.sent += 1
+
+    def receive(self) -> list:
+        out = []
+        for data in self.transport.recv():
+            try:
+                msgs = self.mav.parse_buffer(data) or []
+            except mavlink.MAVError:
+                self.bad += 1
+                continue
+            for m in msgs:
+                if m.get_type() == "BAD_DATA":
+                    self.bad += 1
+                else:
+                    out.append(m)
+        self.received += len(out)
+        return out
+
+    def set_interval(self, msg_id: int, interval_us: float) -> bool:
+        """MAV_CMD_SET_MESSAGE_INTERVAL semantics: 0 = default rate, -1 = off, > 0 = period in us."""
+        if msg_id not in STREAMABLE:
+            return False
+        if interval_us == 0:
+            self.interval_s[msg_id] = self.default_interval_s.get(msg_id, 0.0)
+        elif interval_us < 0:
+            self.interval_s[msg_id] = 0.0
+        else:
+            self.interval_s[msg_id] = max(interval_us * 1e-6, 1e-3)
+        self.next_due_s.pop(msg_id, None)
+        return True
+
+    def due(self, now_s: float) -> list[int]:
+        """Stream ids due at now_s; schedules the next send on a fixed grid (no drift, no bursts)."""
+        out = []
+        nd = self.next_due_s
+        for mid, period in self.interval_s.items():
+            if period <= 0.0:
+                continue
+            t = nd.get(mid)
+            if t is None or now_s >= t:
+                out.append(mid)
+                t = now_s + period if t is None or now_s - t > period else t + period
+                nd[mid] = t
+        return out

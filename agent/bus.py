@@ -52,6 +52,16 @@ def vid_from_key(key: str) -> int | None:
         return None
 
 
+def _drain(q: deque) -> list:
+    """Everything in q, oldest first (popleft is atomic: safe against a Zenoh thread appending)."""
+    out = []
+    try:
+        while True:
+            out.append(q.popleft())
+    except IndexError:
+        return out
+
+
 class Bus(Protocol):
     """What an agent needs from the network. Every method is non-blocking."""
 
@@ -170,23 +180,14 @@ class ZenohBus:
     def publish_status(self, data: bytes) -> None:
         self.pub_status.put(data)
 
-    @staticmethod
-    def _drain(q: deque) -> list:
-        out = []
-        try:
-            while True:
-                out.append(q.popleft())
-        except IndexError:
-            return out
-
     def drain_states(self):
-        return self._drain(self._states)
+        return _drain(self._states)
 
     def drain_liveliness(self):
-        return self._drain(self._alive)
+        return _drain(self._alive)
 
     def drain_commands(self):
-        return self._drain(self._cmds)
+        return _drain(self._cmds)
 
     def set_last_command(self, data: bytes | None) -> None:
         self._last_cmd = data
@@ -296,7 +297,6 @@ class MemoryBus:
     drain_states = ZenohBus.drain_states
     drain_liveliness = ZenohBus.drain_liveliness
     drain_commands = ZenohBus.drain_commands
-    _drain = ZenohBus._drain
 
     def set_last_command(self, data: bytes | None) -> None:
         self._last_cmd = data

@@ -1,0 +1,495 @@
+"""The agent: bus + neighbour table + MAVLink link + controller + phases, one control period per `tick`.
+
+`Agent.tick(now)` does one period and never blocks, so the launcher's lockstep mode and the tests drive
+it with a manual clock; `Agent.run(stop)` ticks on absolute deadlines of the run clock (no drift) and
+measures rate, jitter (lateness of each wake-up behind its deadline) and deadline misses (whole periods
+skipped). Phases and command semantics: agent.phases. Wire formats: agent.wire.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from collections.abc import Callable
+
+from pymavlink.dialects.v20 import common as mav
+
+from agent import wire
+from agent.control import thrust
+from agent.control.trajectory import min_jerk
+from agent.controller import VehicleController
+from agent.formation import FormationPlan
+from agent.mavlink_link import AUTO_LOITER, OFFBOARD, MavlinkLink
+from agent.neighbours import NeighbourTable
+from agent.phases import AIRBORNE, GROUND, OFFBOARD_RETRY_S, PRESTREAM_S, TAKEOFF_TIMEOUT_S, Phase
+from agent.scenario import Scenario
+
+STATUS_PERIOD_S = 0.5
+HOLD_DAMPING_PER_S = 1.0  # hold setpoint: a = -k v, m/s^2 per m/s
+HOLD_ACCEL_MAX = 2.0  # m/s^2
+LATE_JOIN_QUERIES_AT_S = (0.0, 1.0, 2.5)  # after start, while nothing has been commanded
+JITTER_WINDOW = 1000
+GOTO_DEFAULT_S = 5.0
+
+
+class LoopStats:
+    """Tick count, deadline misses and wake-up lateness (run-clock seconds) of the control loop."""
+
+    def __init__(self) -> None:
+        self.ticks = 0
+        self.deadline_misses = 0
+        self._late = [0.0] * JITTER_WINDOW
+        self._n = 0
+        self._rate_t0: float | None = None
+        self._rate_n0 = 0
+        self.rate_hz = 0.0
+
+    def record(self, lateness_s: float) -> None:
+        self._late[self._n % JITTER_WINDOW] = lateness_s
+        self._n += 1
+
+    def tick(self, now: float) -> None:
+        self.ticks += 1
+        if self._rate_t0 is None:
+            self._rate_t0, self._rate_n0 = now, self.ticks
+        elif now - self._rate_t0 >= 1.0:  # rate over the last >= 1 s of run time
+            self.rate_hz = (self.ticks - self._rate_n0) / (now - self._rate_t0)
+            self._rate_t0, self._rate_n0 = now, self.ticks
+
+    def jitter_ms_p99(self) -> float:
+        n = min(self._n, JITTER_WINDOW)
+        if n == 0:
+            return 0.0
+        a = sorted(self._late[:n])
+        return 1e3 * a[min(n - 1, int(0.99 * n))]
+
+    def as_dict(self) -> dict:
+        return {"rate_hz": round(self.rate_hz, 2), "jitter_ms_p99": round(self.jitter_ms_p99(), 3),
+                "deadline_misses": self.deadline_misses, "ticks": self.ticks}
+
+
+class Agent:
+    """One vehicle's agent. `link` is None exactly for a virtual leader.
+
+    on_exit: what `shutdown()` does with an airborne vehicle, "hold" (AUTO.LOITER) or "land";
+    default comms.lost_action.
+    """
+
+    def __init__(self, scenario: Scenario, vid: int, bus, clock, link: MavlinkLink | None = None, *,
+                 on_exit: str | None = None, plan: FormationPlan | None = None, late_join: bool = True):
+        self.sc = scenario
+        self.vid = vid
+        self.vehicle = scenario.vehicle(vid)
+        self.role = self.vehicle.role
+        if (link is None) != (self.role == "virtual"):
+            raise ValueError(f"vehicle {vid} ({self.role}): a link is needed exactly for a real vehicle")
+        self.bus = bus
+        self.clock = clock
+        self.link = link
+        self.on_exit = on_exit or scenario.comms.lost_action
+        self.plan = plan or FormationPlan(scenario)
+        self.period_s = 1.0 / scenario.control.rate_hz
+        self.controller = None if self.role == "virtual" else VehicleController(scenario, vid, self.plan)
+        self.rejected = wire.Rejections()
+        self.nb = NeighbourTable([e.parent for e in scenario.parents(vid)], scenario.stale_after_s,
+                                 scenario.comms.lost_after, wire.StateValidator(self.rejected))
+        self.encoder = wire.StateEncoder(vid)
+        self.stats = LoopStats()
+        self.phase = Phase.IDLE
+        self.failsafe: str | None = None
+        self.degraded: str | None = None  # lost_action in force
+        self.start_t: float | None = None  # run time of formation t = 0 (pending or running)
+        self.last_cmd: wire.Command | None = None
+        self.ack: str | None = None
+        self.ack_result = ""
+        self._seen_cids: set[str] = set()
+        self.saturated_ticks = 0
+        self.last_command = None  # last controller Command
+        self._last_ctrl_t: float | None = None
+        self._phase_t = 0.0  # run time the phase was entered
+        self._stream_since: float | None = None
+        self._offboard_asked_t = -math.inf
+        self._takeoff_sent = False
+        self._arm_asked_t = -math.inf
+        self._t0: float | None = None
+        self._late_queries = list(LATE_JOIN_QUERIES_AT_S) if late_join else []
+        self._late_pending = False
+        self._commanded = False
+        self._next_status_t = -math.inf
+        self._status_now = False
+        # Virtual leader's published state and its goto move.
+        self._goto: tuple[float, float, tuple, tuple] | None = None  # (t0, t1, p0, p1)
+        self._hold_p: tuple | None = None
+        self.published = 0
+
+    # ------------------------------------------------------------------------------------ helpers
+
+    def _enter(self, phase: Phase, now: float) -> None:
+        if phase != self.phase:
+            self.phase = phase
+            self._phase_t = now
+            self._status_now = True
+
+    def formation_time(self, now: float) -> float | None:
+        if self.phase == Phase.FORMATION and self.start_t is not None:
+            return now - self.start_t
+        return None
+
+    def ready(self, now: float) -> bool:
+        return self.link is None or self.link.telemetry_ok(now)
+
+    # ------------------------------------------------------------------------------------ the tick
+
+    def tick(self, now: float | None = None) -> None:
+        """One control period at run time `now` (default: the clock's now)."""
+        now = self.clock.now() if now is None else now
+        if self._t0 is None:
+            self._t0 = now
+        link = self.link
+        if link is not None:
+            link.poll(now)
+        nb = self.nb
+        for vid, recv_t, data in self.bus.drain_states():
+            nb.on_sample(vid, recv_t, data)
+        for vid, alive in self.bus.drain_liveliness():
+            nb.on_liveliness(vid, alive)
+        for data in self.bus.drain_commands():
+            cmd = wire.decode_command(data, self.rejected)
+            if cmd is not None:
+                self.handle_command(cmd, now)
+        self._late_join(now)
+        if link is None:
+            self._step_virtual(now)
+        else:
+            self._step_vehicle(now)
+        self.stats.tick(now)
+        if now >= self._next_status_t or self._status_now:
+            self._next_status_t = now + STATUS_PERIOD_S
+            self._status_now = False
+            self.bus.publish_status(wire.encode_status(self.status(now)))
+
+    # ------------------------------------------------------------------------------------ commands
+
+    def handle_command(self, cmd: wire.Command, now: float, *, late: bool = False) -> None:
+        if cmd.cid in self._seen_cids or not cmd.for_vehicle(self.vid):
+            return
+        self._seen_cids.add(cmd.cid)
+        self._commanded = True
+        result = self._apply(cmd, now)
+        if not late:
+            self.ack, self.ack_result = cmd.cid, result
+        if result == "ok" and cmd.cmd != "goto":
+            self.last_cmd = cmd
+            self.bus.set_last_command(wire.encode_command(cmd))
+        self._status_now = True
+
+    def _apply(self, cmd: wire.Command, now: float) -> str:
+        ph = self.phase
+        if cmd.cmd == "goto":
+            if self.role != "virtual":
+                return "ignored: goto is for the virtual leader"
+            p0 = self._virtual_pva(now)[0]
+            dur = cmd.duration or GOTO_DEFAULT_S
+            self._goto = (now, now + dur, p0, cmd.target)
+            return "ok"
+        if cmd.cmd == "takeoff":
+            if ph not in GROUND:
+                return f"ignored: {ph}"
+            self._begin_takeoff(now)
+            return "ok"
+        if cmd.cmd == "start":
+            if ph in (Phase.FORMATION, Phase.LANDING):
+                return f"ignored: {ph}"
+            self.start_t = cmd.start_t
+            self._goto = None
+            if ph in GROUND:
+                self._begin_takeoff(now)
+            return "ok"
+        if cmd.cmd == "land":
+            if ph not in AIRBORNE:
+                return f"ignored: {ph}"
+            self.start_t = None
+            if self.link is not None:
+                self.link.land(now)
+            self._enter(Phase.LANDING, now)
+            return "ok"
+        if cmd.cmd == "hold":
+            if ph not in AIRBORNE:
+                return f"ignored: {ph}"
+            self.start_t = None
+            self.degraded = None
+            self._hold(now)
+            return "ok"
+        return "ignored: unknown"
+
+    def _begin_takeoff(self, now: float) -> None:
+        self.failsafe = None
+        self._takeoff_sent = False
+        self._arm_asked_t = -math.inf
+        self._enter(Phase.TAKEOFF, now)
+
+    def _hold(self, now: float, failsafe: str | None = None) -> None:
+        """Hand the vehicle to PX4 Hold (AUTO.LOITER) and wait in READY."""
+        if self.link is not None:
+            self.link.set_mode(AUTO_LOITER, now)
+        if self.controller is not None:
+            self.controller.reset()
+        self._stream_since = None
+        self._last_ctrl_t = None
+        if failsafe:
+            self.failsafe = failsafe
+        self._hold_p = self._virtual_pva(now)[0] if self.link is None else None
+        self._enter(Phase.READY, now)
+
+    def _late_join(self, now: float) -> None:
+        """Adopt the newest last command the fleet reports, if nothing was commanded to us yet."""
+        if self._commanded:
+            self._late_queries = []
+            self._late_pending = False
+            return
+        if self._late_pending:
+            replies, done = self.bus.drain_last_commands()
+            if not done:
+                return
+            self._late_pending = False
+            cmds = [c for c in (wire.decode_command(r, wire.Rejections()) for r in replies) if c is not None]
+            if cmds:
+                newest = max(cmds, key=lambda c: c.t)
+                self._late_queries = []
+                self.handle_command(newest, now, late=True)
+            return
+        if self._late_queries and now - self._t0 >= self._late_queries[0]:
+            self._late_queries.pop(0)
+            self.bus.request_last_commands()
+            self._late_pending = True
+
+    # ------------------------------------------------------------------------------------ vehicle
+
+    def _step_vehicle(self, now: float) -> None:
+        link = self.link
+        ph = self.phase
+        if link.failsafe is not None:
+            # Autopilot silent: stop commanding (nothing would arrive; PX4 runs its own failsafe).
+            self.failsafe = link.failsafe
+            self._publish_vehicle_state(now)
+            return
+        if self.failsafe == "autopilot_lost":
+            self.failsafe = None
+        if ph == Phase.TAKEOFF:
+            self._step_takeoff(now)
+        elif ph == Phase.READY:
+            if self.start_t is not None:
+                self._prepare_formation(now)
+        elif ph == Phase.FORMATION:
+            self._step_formation(now)
+        elif ph == Phase.LANDING:
+            if self._phase_t + 1.0 < now and (link.landed_state == 1 or not link.armed):
+                self._enter(Phase.LANDED, now)
+        self._publish_vehicle_state(now)
+
+    def _step_takeoff(self, now: float) -> None:
+        link = self.link
+        if not link.telemetry_ok(now):
+            return  # wait for the autopilot (a takeoff ordered before it was up)
+        if not link.armed:
+            if not link.pending(mav.MAV_CMD_COMPONENT_ARM_DISARM) and now - self._arm_asked_t > 1.0:
+                self._arm_asked_t = now
+                link.arm(now)
+            return
+        if not self._takeoff_sent:
+            self._takeoff_sent = True
+            link.takeoff(self.sc.takeoff_altitude, now)
+            return
+        res = link.result(mav.MAV_CMD_NAV_TAKEOFF)
+        if res is not None and res not in (mav.MAV_RESULT_ACCEPTED,):
+            self.failsafe = f"takeoff_refused:{res}"
+            self._takeoff_sent = False  # try again (PX4 may have disarmed meanwhile)
+            return
+        high = link.p_world is not None and link.p_world[2] - self.vehicle.origin[2] >= 0.8 * self.sc.takeoff_altitude
+        airborne = link.landed_state == 2 or (link.landed_state == 0 and high)
+        if res == mav.MAV_RESULT_ACCEPTED and link.mode == AUTO_LOITER and airborne:
+            self.failsafe = None
+            self._enter(Phase.READY, now)
+        elif now - self._phase_t > TAKEOFF_TIMEOUT_S:
+            self.failsafe = "takeoff_timeout"
+            self._hold(now)
+
+    def _prepare_formation(self, now: float) -> None:
+        """READY with a start pending: pre-stream, ask OFFBOARD, enter FORMATION at start_t."""
+        link = self.link
+        if not self._send_hold_setpoint(now):
+            return
+        if self._stream_since is None:
+            self._stream_since = now
+        if link.mode == OFFBOARD:
+            if now >= self.start_t:
+                self.controller.reset()
+                self._last_ctrl_t = None
+                self.degraded = None
+                self._enter(Phase.FORMATION, now)
+            return
+        if now - self._stream_since >= PRESTREAM_S and now - self._offboard_asked_t >= OFFBOARD_RETRY_S:
+            self._offboard_asked_t = now
+            link.set_mode(OFFBOARD, now)
+
+    def _step_formation(self, now: float) -> None:
+        link, nb = self.link, self.nb
+        if self.role == "follower":
+            if self.degraded is None and nb.all_lost(now):
+                self.degraded = self.sc.comms.lost_action
+                self._status_now = True
+                if self.degraded == "land":
+                    link.land(now)
+                else:
+                    link.set_mode(AUTO_LOITER, now)
+                self._last_ctrl_t = None
+            elif self.degraded is not None and not nb.all_lost(now):
+                if self.degraded == "land" and link.landed_state == 1:
+                    self._enter(Phase.LANDED, now)
+                    return
+                if link.mode == OFFBOARD:  # back in: rejoin
+                    self.degraded = None
+                    self._status_now = True
+                elif now - self._offboard_asked_t >= OFFBOARD_RETRY_S:
+                    self._offboard_asked_t = now
+                    link.set_mode(OFFBOARD, now)
+        if self.degraded is not None:
+            if self.degraded == "land" and link.landed_state == 1:
+                self._enter(Phase.LANDED, now)
+                return
+            self._send_hold_setpoint(now)  # keep the stream recent for the switch back
+            return
+        if link.mode != OFFBOARD and now - self._offboard_asked_t > 1.0 and now - self._phase_t > 1.0:
+            # Someone else (RC, PX4 failsafe) took the vehicle: do not fight it.
+            self.start_t = None
+            self.failsafe = f"mode:{link.mode_name}"
+            self._stream_since = None
+            self._enter(Phase.READY, now)
+            return
+        if not link.telemetry_ok(now):
+            return
+        t = now - self.start_t
+        dt = 0.0 if self._last_ctrl_t is None else now - self._last_ctrl_t
+        self._last_ctrl_t = now
+        cmd = self.controller.update(t, link.p_world, link.v_world, nb.live(now), dt)
+        self.last_command = cmd
+        if cmd.sat_xy or cmd.sat_z:
+            self.saturated_ticks += 1
+        if self.sc.control.setpoint == "accel":
+            ok = link.send_accel(cmd.accel, now)
+        else:
+            ok = link.send_attitude(cmd.q, cmd.thrust, now)
+        if not ok:
+            self._hold(now, failsafe="bad_setpoint")
+
+    def hold_accel(self) -> tuple[float, float, float]:
+        """Velocity damping: what the agent streams while waiting (pre-stream, degraded)."""
+        v = self.link.v_world or (0.0, 0.0, 0.0)
+        k, m = HOLD_DAMPING_PER_S, HOLD_ACCEL_MAX
+        return tuple(min(max(-k * x, -m), m) for x in v)
+
+    def _send_hold_setpoint(self, now: float) -> bool:
+        link = self.link
+        if not link.telemetry_ok(now):
+            return False
+        a = self.hold_accel()
+        if self.sc.control.setpoint == "accel":
+            return link.send_accel(a, now)
+        psi = self.controller.psi
+        t_spec, phi, theta = thrust.thrust_attitude_from_accel(a, psi)
+        q = thrust.quaternion_from_euler(phi, theta, psi)
+        return link.send_attitude(q, thrust.normalised_thrust(t_spec, self.controller.hover_thrust), now)
+
+    def _publish_vehicle_state(self, now: float) -> None:
+        link = self.link
+        if link.p_world is None or link.t_pos is None or now - link.t_pos > self.nb.lost_after_s:
+            return  # nothing trustworthy to tell the children
+        acc = self.last_command.accel if (self.last_command is not None and self.phase == Phase.FORMATION) else None
+        self.bus.publish_state(self.encoder.encode(now, link.p_world, link.v_world, acc, str(self.phase)))
+        self.published += 1
+
+    # ------------------------------------------------------------------------------------ virtual
+
+    def _virtual_pva(self, now: float):
+        if self._goto is not None:
+            t0, t1, p0, p1 = self._goto
+            return min_jerk(now, t0, t1, p0, p1)
+        if self._hold_p is not None:
+            return self._hold_p, (0.0, 0.0, 0.0), (0.0, 0.0, 0.0)
+        t = self.formation_time(now)
+        return self.plan.centre(0.0 if t is None else t)
+
+    def _step_virtual(self, now: float) -> None:
+        ph = self.phase
+        if ph == Phase.TAKEOFF:
+            self._enter(Phase.READY, now)
+        elif ph == Phase.READY and self.start_t is not None and now >= self.start_t:
+            self._hold_p = None
+            self._enter(Phase.FORMATION, now)
+        elif ph == Phase.LANDING:
+            self._enter(Phase.LANDED, now)
+        p, v, a = self._virtual_pva(now)
+        self.bus.publish_state(self.encoder.encode(now, p, v, a, str(self.phase)))
+        self.published += 1
+
+    # ------------------------------------------------------------------------------------ status
+
+    def status(self, now: float) -> dict:
+        link = self.link
+        t_form = self.formation_time(now)
+        return {
+            "id": self.vid, "t": now, "role": self.role, "phase": str(self.phase),
+            "armed": bool(link.armed) if link else False, "mode": link.mode_name if link else "virtual",
+            "failsafe": self.failsafe, "ready": self.ready(now), "degraded": self.degraded,
+            "ack": self.ack, "ack_result": self.ack_result,
+            "last_cmd": self.last_cmd.to_map() if self.last_cmd else None,
+            "formation_t": t_form, "start_t": self.start_t,
+            "loop": self.stats.as_dict(),
+            "comms": {"rejected": self.rejected.as_dict(), "state_age_ms": self.nb.age_stats_ms(),
+                      "parents": self.nb.counts(now)},
+            "saturated_ticks": self.saturated_ticks,
+            "refused_setpoints": link.refused if link else 0,
+        }
+
+    # ------------------------------------------------------------------------------------ running
+
+    def run(self, stop: Callable[[], bool], max_ticks: int | None = None) -> None:
+        """Tick on absolute run-clock deadlines until stop() is true (checked every period)."""
+        period, clock, st = self.period_s, self.clock, self.stats
+        t_next = clock.now()
+        while not stop():
+            now = clock.now()
+            late = now - t_next
+            if late >= period:  # overran whole periods: count them, do not burst to catch up
+                skipped = int(late // period)
+                st.deadline_misses += skipped
+                t_next += skipped * period
+                late = now - t_next
+            st.record(max(0.0, late))
+            self.tick(now)
+            if max_ticks is not None and st.ticks >= max_ticks:
+                return
+            t_next += period
+            clock.sleep_until(t_next)
+
+    def shutdown(self, wall_budget_s: float = 0.6) -> None:
+        """Leave the vehicle safe: an airborne one goes to hold or lands (on_exit); wait briefly for the ack."""
+        link = self.link
+        if link is not None and self.phase in AIRBORNE and link.failsafe is None:
+            now = self.clock.now()
+            if self.on_exit == "land":
+                link.land(now)
+                cmd = mav.MAV_CMD_NAV_LAND
+                self._enter(Phase.LANDING, now)
+            else:
+                link.set_mode(AUTO_LOITER, now)
+                cmd = mav.MAV_CMD_DO_SET_MODE
+                self._enter(Phase.READY, now)
+            deadline = time.monotonic() + wall_budget_s
+            while link.pending(cmd) and time.monotonic() < deadline:
+                time.sleep(0.01)
+                link.poll(self.clock.now())
+        try:
+            self.bus.publish_status(wire.encode_status(self.status(self.clock.now())))
+        except Exception:  # the session may already be closing; the status is best effort
+            pass

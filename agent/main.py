@@ -1,0 +1,109 @@
+"""`formation-agent`: one vehicle's agent process (DESIGN.md "Command line").
+
+    formation-agent --scenario S --id I [--zenoh CONFIG.json5] [--mavlink URL] [--speed X] [--epoch E]
+                    [--on-exit hold|land] [--set key=value ...]
+
+Bad input: one line on stderr, exit status 2 (no traceback). A resource that cannot be opened (MAVLink
+port in use, Zenoh endpoint) -> one line, exit 1. SIGINT / SIGTERM: the airborne vehicle is handed to
+PX4 Hold or lands (--on-exit, default comms.lost_action), the Zenoh session is closed, exit 0 within 2 s.
+"""
+
+from __future__ import annotations
+
+import argparse
+import signal
+import sys
+import threading
+
+
+class _Parser(argparse.ArgumentParser):
+    def error(self, message: str):  # one line, status 2, as for every other bad input
+        print(f"formation-agent: {message}", file=sys.stderr)
+        raise SystemExit(2)
+
+
+def _parser() -> argparse.ArgumentParser:
+    p = _Parser(prog="formation-agent", description="One vehicle's formation agent (Zenoh + MAVLink).")
+    p.add_argument("--scenario", required=True, help="scenario TOML file")
+    p.add_argument("--id", type=int, required=True, help="vehicle id in the scenario")
+    p.add_argument("--zenoh", metavar="CONFIG", help="Zenoh JSON5 config file (replaces [network])")
+    p.add_argument("--mavlink", metavar="URL", help="udpin:H:P | udpout:H:P | tcp:H:P | /dev/tty..:BAUD")
+    p.add_argument("--speed", type=float, help="run clock speed (FORMATION_SPEED)")
+    p.add_argument("--epoch", type=float, help="run clock epoch, Unix s (FORMATION_EPOCH)")
+    p.add_argument("--on-exit", choices=("hold", "land"), help="on SIGINT/SIGTERM (default comms.lost_action)")
+    p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="scenario override")
+    return p
+
+
+def _fail(msg: str, code: int = 2) -> int:
+    print(f"formation-agent: {msg}", file=sys.stderr)
+    return code
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = _parser().parse_args(argv)
+    from agent.clock import clock_from_args
+    from agent.scenario import ScenarioError, load_scenario
+
+    try:
+        sc = load_scenario(args.scenario, args.set)
+        vehicle = sc.vehicle(args.id)
+    except ScenarioError as exc:
+        return _fail(str(exc))
+    try:
+        clock = clock_from_args(args.speed, args.epoch)
+    except ValueError as exc:
+        return _fail(str(exc))
+
+    import zenoh
+
+    from agent.bus import ZenohBus, zenoh_config
+    from agent.loop import Agent
+    from agent.mavlink_link import MavlinkLink
+    from agent.mavlink_transport import default_url, open_transport
+
+    try:
+        cfg = zenoh_config(sc.network, args.zenoh)
+    except Exception as exc:  # zenoh raises ZError for a bad or missing file
+        return _fail(f"--zenoh {args.zenoh}: {str(exc).splitlines()[0] if str(exc) else type(exc).__name__}")
+
+    link = None
+    if vehicle.role != "virtual":
+        url = args.mavlink or vehicle.mavlink or default_url(vehicle.id)
+        try:
+            transport = open_transport(url)
+        except ValueError as exc:
+            return _fail(str(exc))
+        except OSError as exc:
+            return _fail(f"cannot open MAVLink {url}: {exc.strerror or exc}", 1)
+        link = MavlinkLink(transport, clock, sysid=vehicle.id, origin=vehicle.origin,
+                           telemetry_hz=sc.control.rate_hz)
+
+    stop = threading.Event()
+
+    def on_signal(signum, frame) -> None:
+        stop.set()
+
+    signal.signal(signal.SIGINT, on_signal)
+    signal.signal(signal.SIGTERM, on_signal)
+    try:
+        try:
+            session = zenoh.open(cfg)
+        except Exception as exc:
+            return _fail(f"cannot open the Zenoh session: {str(exc).splitlines()[0] if str(exc) else exc}", 1)
+        with session:
+            bus = ZenohBus(session, sc.fleet, vehicle.id, [e.parent for e in sc.parents(vehicle.id)], clock)
+            agent = Agent(sc, vehicle.id, bus, clock, link, on_exit=args.on_exit)
+            try:
+                agent.run(stop.is_set)
+            finally:
+                agent.shutdown()
+                bus.close()
+    finally:
+        if link is not None:
+            link.close()
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

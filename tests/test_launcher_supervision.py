@@ -1,0 +1,48 @@
+"""The launcher as a user runs it: refusals before anything starts, and no orphans when it is killed."""
+
+import signal
+import subprocess
+import sys
+from pathlib import Path
+
+from tests.procutil import kill_all, pids_with, wait_for
+
+ROOT = Path(__file__).resolve().parents[1]
+SHORT = ROOT / "tests" / "scenarios" / "short-triangle.toml"
+
+
+def launch(*args, **kw):
+    return subprocess.Popen([sys.executable, "-m", "launcher.cli", "launch", *map(str, args)], cwd=ROOT,
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, **kw)
+
+
+def test_refuses_gains_that_cannot_converge_and_starts_nothing(tmp_path):
+    out = tmp_path / "run"
+    p = launch(SHORT, "--out", out, "--set", "control.gamma=0.01", "--set", "control.zeta=0.5")
+    stdout, stderr = p.communicate(timeout=60)
+    assert p.returncode == 2 and stderr.count("\n") == 1 and "refusing to fly" in stderr and "Theorem 1" in stderr
+    assert not out.exists()
+
+
+def test_refuses_a_non_empty_output_folder(tmp_path):
+    out = tmp_path / "run"
+    out.mkdir()
+    (out / "log.mcap").write_bytes(b"precious")
+    p = launch(SHORT, "--out", out)
+    _, stderr = p.communicate(timeout=60)
+    assert p.returncode == 2 and "not empty" in stderr and (out / "log.mcap").read_bytes() == b"precious"
+
+
+def test_killing_the_launcher_leaves_no_child(tmp_path):
+    out = tmp_path / "killed"
+    marker = str(out / "scenario.toml")
+    p = launch(SHORT, "--out", out, "--speed", "2", "--quiet", "--port-offset", "300")
+    try:
+        # agents x3, sims x2 and the recorder all run with the run's scenario file on their command line
+        assert wait_for(lambda: len(pids_with(marker)) >= 6, 30.0), pids_with(marker)
+        p.send_signal(signal.SIGKILL)
+        p.wait(timeout=10)
+        assert wait_for(lambda: not pids_with(marker), 10.0), f"orphans left: {pids_with(marker)}"
+    finally:
+        p.kill()
+        kill_all(marker)

@@ -229,7 +229,8 @@ class Agent:
         self._enter(Phase.TAKEOFF, now)
 
     def _hold(self, now: float, failsafe: str | None = None) -> None:
-        """Hand the vehicle to PX4 Hold (AUTO.LOITER) and wait in READY."""
+        """Hand the vehicle to PX4 Hold (AUTO.LOITER) and wait in READY (a pending start is dropped)."""
+        self.start_t = None
         if self.link is not None:
             self.link.set_mode(AUTO_LOITER, now)
         if self.controller is not None:

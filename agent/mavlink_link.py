@@ -212,9 +212,21 @@ class MavlinkLink:
                 if m.command in self._pending:
                     self._pending[m.command][2] = now  # still working: do not retransmit yet
                 return
-            if m.command in self._pending:
-                del self._pending[m.command]
+            pend = self._pending.pop(m.command, None)
+            if pend is not None:
                 self.results[m.command] = (m.result, now)
+                if m.result == mav.MAV_RESULT_ACCEPTED:
+                    self._assume_mode(m.command, pend[0])
+
+    def _assume_mode(self, cmd: int, params) -> None:
+        """An accepted mode change is believed at once; the next 1 Hz HEARTBEAT confirms or corrects it.
+        Without this, a decision taken before that heartbeat would read the old mode."""
+        if cmd == mav.MAV_CMD_DO_SET_MODE:
+            self.main_mode, self.sub_mode = int(params[1]), int(params[2])
+        elif cmd == mav.MAV_CMD_NAV_TAKEOFF:
+            self.main_mode, self.sub_mode = AUTO_TAKEOFF
+        elif cmd == mav.MAV_CMD_NAV_LAND:
+            self.main_mode, self.sub_mode = AUTO_LAND
 
     # ------------------------------------------------------------------------------------- state
 

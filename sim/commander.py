@@ -185,7 +185,7 @@ class Commander:
             self.failsafe = True
             target = LAND if self.p.of_loss_land else HOLD
             self._enter(target, pos, yaw, keep_failsafe=True)
-            self._say(2, f"Failsafe activated: offboard signal lost, switching to {MODE_NAMES[target]}")
+            self._say(2, f"Failsafe: offboard lost, switching to {MODE_NAMES[target]}")
         if self.landed:
             if self.took_off and now_s - self.t_landed >= self.p.disarm_land_s:
                 self._disarm("Disarmed by auto disarm on land")

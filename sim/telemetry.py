@@ -80,7 +80,7 @@ class Telemetry:
         if com.mode in (HOLD, TAKEOFF, LAND, RTL):
             base |= _AUTO_FLAGS
         elif com.mode == OFFBOARD:
-            base |= mavlink.MAV_MODE_FLAG_GUIDED_ENABLED
+            base |= mavlink.MAV_MODE_FLAG_STABILIZE_ENABLED  # PX4: 17 disarmed / 145 armed
         if com.failsafe:
             status = mavlink.MAV_STATE_CRITICAL
         else:

@@ -1,0 +1,216 @@
+"""PX4 rules on the MAVLink link, in lockstep: offboard failsafe timing, rejection, commands, params."""
+
+from __future__ import annotations
+
+import math
+
+import pytest
+from pymavlink.dialects.v20 import common as mavlink
+
+from sim.config import Model, SimConfig, SimSettings
+from sim.testing import Harness, level_q
+
+HOVER = Model().hover_thrust
+SET_MODE = mavlink.MAV_CMD_DO_SET_MODE
+ARM = mavlink.MAV_CMD_COMPONENT_ARM_DISARM
+HOLD_MODE = 0x03040000
+LAND_MODE = 0x06040000
+OFFBOARD_MODE = 0x00060000
+
+
+def _last_heartbeat(h: Harness):
+    return h.client.of_type("HEARTBEAT")[-1]
+
+
+def _offboard_hover(h: Harness, seconds: float = 1.0) -> None:
+    h.arm_and_takeoff()
+    h.client.attitude(level_q(), HOVER)
+    h.client.command(SET_MODE, 1, 6, 0)
+    h.run(seconds, 0.02, lambda hh: hh.client.attitude(level_q(), HOVER))
+    assert h.ack(SET_MODE) == mavlink.MAV_RESULT_ACCEPTED
+    assert h.ap.mode_name == "Offboard"
+
+
+@pytest.mark.parametrize(("timeout_s", "action", "mode"), [(1.0, "hold", "Hold"), (0.5, "land", "Land")])
+def test_offboard_loss_failsafe_fires_between_timeout_and_timeout_plus_half(timeout_s, action, mode):
+    h = Harness(SimConfig(vehicle_id=1, settings=SimSettings(offboard_loss_timeout_s=timeout_s,
+                                                             offboard_loss_action=action)))
+    _offboard_hover(h)
+    t_last = h.t
+    h.client.attitude(level_q(), HOVER)  # the last setpoint, handled at the next advance
+    fired = None
+    while fired is None and h.t < t_last + 3.0:
+        h.run(0.005)
+        if h.ap.commander.failsafe:
+            fired = h.t
+    assert fired is not None
+    assert timeout_s <= fired - t_last <= timeout_s + 0.5 * timeout_s
+    assert h.ap.mode_name == mode
+    h.run(1.2)  # next heartbeat says so
+    hb = _last_heartbeat(h)
+    assert hb.custom_mode == (HOLD_MODE if action == "hold" else LAND_MODE)
+    assert hb.system_status == mavlink.MAV_STATE_CRITICAL
+    texts = [m.text for m in h.client.of_type("STATUSTEXT")]
+    assert any("offboard" in t.lower() and mode in t for t in texts)
+
+
+def test_offboard_rejected_without_recent_setpoint():
+    h = Harness(SimConfig(vehicle_id=1))
+    h.client.command(SET_MODE, 1, 6, 0)
+    h.run(0.05)
+    assert h.ack(SET_MODE) == mavlink.MAV_RESULT_TEMPORARILY_REJECTED
+    h.client.attitude(level_q(), 0.0)
+    h.run(1.1)  # the one setpoint is now older than COM_OF_LOSS_T
+    h.client.command(SET_MODE, 1, 6, 0)
+    h.run(0.05)
+    assert h.ack(SET_MODE) == mavlink.MAV_RESULT_TEMPORARILY_REJECTED
+    h.client.attitude(level_q(), 0.0)
+    h.client.command(SET_MODE, 1, 6, 0)
+    h.run(0.05)
+    assert h.ack(SET_MODE) == mavlink.MAV_RESULT_ACCEPTED
+    h.run(1.2)
+    assert _last_heartbeat(h).custom_mode == OFFBOARD_MODE
+    assert _last_heartbeat(h).base_mode == 17  # custom mode | guided, disarmed
+
+
+BAD_ATTITUDE = [
+    ((math.nan, 0.0, 0.0, 0.0), 0.5),
+    ((1.5, 0.0, 0.0, 0.0), 0.5),  # |q| far from 1
+    ((1.0, 0.0, 0.0, 0.0), 1.2),  # thrust above 1
+    ((1.0, 0.0, 0.0, 0.0), -0.1),
+    ((1.0, 0.0, 0.0, 0.0), math.nan),
+]
+
+
+@pytest.mark.parametrize(("q", "thrust"), BAD_ATTITUDE)
+def test_malformed_attitude_setpoints_are_rejected_and_never_flown(q, thrust):
+    h = Harness(SimConfig(vehicle_id=1))
+    _offboard_hover(h)
+    z0 = h.ap.truth.position_m[2]
+    before = h.ap.rejected_setpoints
+    h.run(0.5, 0.02, lambda hh: hh.client.attitude(q, thrust))
+    assert h.ap.rejected_setpoints - before == 25
+    # The good hover setpoint is still what flies; the bad stream did not refresh the timer either.
+    assert abs(h.ap.truth.position_m[2] - z0) < 0.05
+    h.run(0.7, 0.02, lambda hh: hh.client.attitude(q, thrust))
+    assert h.ap.commander.failsafe and h.ap.mode_name == "Hold"
+
+
+@pytest.mark.parametrize(("frame", "mask", "acc"), [
+    (1, 0xC3F | 512, (0.0, 0.0, 0.0)),  # FORCE bit
+    (1, 0xC3F, (math.nan, 0.0, 0.0)),
+    (1, 0xC3F, (0.0, 0.0, 1e3)),  # out of range
+    (12, 0xC3F, (0.0, 0.0, 0.0)),  # unsupported frame
+    (1, 0xFFF & ~0x800 & ~0x400 | 0x1FF, (0.0, 0.0, 0.0)),  # nothing to control
+])
+def test_malformed_local_setpoints_are_rejected(frame, mask, acc):
+    h = Harness(SimConfig(vehicle_id=1))
+    h.client.accel(*acc, type_mask=mask, frame=frame)
+    h.client.command(SET_MODE, 1, 6, 0)
+    h.run(0.05)
+    assert h.ap.rejected_setpoints == 1
+    assert h.ack(SET_MODE) == mavlink.MAV_RESULT_TEMPORARILY_REJECTED
+
+
+def test_every_command_is_acknowledged_unknown_unsupported():
+    h = Harness(SimConfig(vehicle_id=1))
+    h.client.command(31000)  # MAV_CMD_USER_1
+    h.client.command(SET_MODE, 1, float(HOLD_MODE), 0)  # the packed-custom-mode pitfall: accepted, no-op
+    h.client.command(SET_MODE, 1, 3, 0)  # POSCTL needs RC
+    h.client.command(mavlink.MAV_CMD_REQUEST_MESSAGE, mavlink.MAVLINK_MSG_ID_AUTOPILOT_VERSION)
+    h.client.command(mavlink.MAV_CMD_REQUEST_MESSAGE, mavlink.MAVLINK_MSG_ID_HOME_POSITION)
+    h.client.command(ARM, math.nan, math.nan)  # malformed: answered, never crashes
+    h.run(0.05)
+    results = [(m.command, m.result) for m in h.client.of_type("COMMAND_ACK")]
+    assert results == [(31000, 3), (SET_MODE, 0), (SET_MODE, 2), (512, 0), (512, 0), (ARM, 2)]
+    assert h.ap.mode_name == "Hold"
+    assert len(h.client.of_type("AUTOPILOT_VERSION")) == 1
+    assert all(m.get_srcSystem() == 1 and m.get_srcComponent() == 1 for m in h.client.received)
+
+
+def test_heartbeat_encoding_and_rates():
+    h = Harness(SimConfig(vehicle_id=1))
+    h.run(2.0)
+    hb = h.client.of_type("HEARTBEAT")
+    assert len(hb) == 2
+    assert (hb[0].type, hb[0].autopilot, hb[0].base_mode, hb[0].custom_mode, hb[0].system_status) == (
+        2, 12, 29, HOLD_MODE, 3)
+    assert len(h.client.of_type("LOCAL_POSITION_NED")) == pytest.approx(100, abs=1)
+    assert len(h.client.of_type("ATTITUDE_QUATERNION")) == pytest.approx(100, abs=1)
+    h.client.command(mavlink.MAV_CMD_SET_MESSAGE_INTERVAL, mavlink.MAVLINK_MSG_ID_LOCAL_POSITION_NED, 1e5)
+    h.client.command(ARM, 1)
+    h.run(0.01)
+    h.client.received.clear()
+    h.run(2.0)
+    assert len(h.client.of_type("LOCAL_POSITION_NED")) == pytest.approx(20, abs=1)
+    hb = h.client.of_type("HEARTBEAT")[-1]
+    assert (hb.base_mode, hb.system_status) == (157, 4)
+
+
+def test_local_position_is_relative_to_origin_and_ned():
+    cfg = SimConfig(vehicle_id=3, start_enu_m=(1.8, 0.3, 0.0), origin_enu_m=(1.0, -1.0, 0.0))
+    h = Harness(cfg)
+    h.run(0.1)
+    lp = h.client.of_type("LOCAL_POSITION_NED")[-1]
+    assert (lp.x, lp.y, lp.z) == pytest.approx((1.3, 0.8, 0.0), abs=1e-6)  # north = dy, east = dx
+
+
+def test_takeoff_hold_land_and_auto_disarm():
+    h = Harness(SimConfig(vehicle_id=1, takeoff_altitude_m=1.2))
+    h.arm_and_takeoff(5.0)
+    assert h.ap.mode_name == "Hold"
+    assert h.ap.truth.position_m[2] == pytest.approx(1.2, abs=0.05)
+    h.client.command(mavlink.MAV_CMD_NAV_LAND)
+    t_land = h.t
+    while h.ap.commander.armed and h.t < t_land + 10.0:
+        h.run(0.05)
+    assert not h.ap.commander.armed and h.ap.truth.landed
+    # 1.2 m at 0.7 m/s, land detection 0.5 s, COM_DISARM_LAND 2 s.
+    assert 1.2 / 0.7 + 2.0 < h.t - t_land < 1.2 / 0.7 + 4.0
+    assert any("auto disarm" in m.text for m in h.client.of_type("STATUSTEXT"))
+    ess = h.client.of_type("EXTENDED_SYS_STATE")[-1]
+    assert ess.landed_state == mavlink.MAV_LANDED_STATE_ON_GROUND
+
+
+def test_preflight_auto_disarm_after_10_s():
+    h = Harness(SimConfig(vehicle_id=1))
+    h.client.command(ARM, 1)
+    h.run(9.9)
+    assert h.ap.commander.armed
+    h.run(0.3)
+    assert not h.ap.commander.armed
+
+
+def test_disarm_in_air_denied_unless_forced():
+    h = Harness(SimConfig(vehicle_id=1))
+    h.arm_and_takeoff()
+    h.client.command(ARM, 0)
+    h.run(0.05)
+    assert h.ack(ARM) == mavlink.MAV_RESULT_DENIED and h.ap.commander.armed
+    h.client.command(ARM, 0, 21196)
+    h.run(0.05)
+    assert h.ack(ARM) == mavlink.MAV_RESULT_ACCEPTED and not h.ap.commander.armed
+
+
+def test_param_protocol_read_set_list():
+    h = Harness(SimConfig(vehicle_id=1))
+    c = h.client
+    c.send(c.mav.param_request_list_encode(1, 1))
+    h.run(0.02)
+    values = {m.param_id: m for m in c.of_type("PARAM_VALUE")}
+    assert {"MPC_THR_HOVER", "COM_OF_LOSS_T", "MIS_TAKEOFF_ALT"} <= set(values)
+    assert values["COM_OF_LOSS_T"].param_count == len(values)
+    c.send(c.mav.param_set_encode(1, 1, b"MIS_TAKEOFF_ALT", 2.5, 9))
+    c.send(c.mav.param_set_encode(1, 1, b"COM_OF_LOSS_T", 1e6, 9))  # out of range: refused
+    h.run(0.02)
+    echoes = c.of_type("PARAM_VALUE")[-2:]
+    assert [(m.param_id, m.param_value) for m in echoes] == [("MIS_TAKEOFF_ALT", 2.5), ("COM_OF_LOSS_T", 1.0)]
+    h.arm_and_takeoff(5.0)
+    assert h.ap.truth.position_m[2] == pytest.approx(2.5, abs=0.06)
+
+
+def test_mission_list_is_empty():
+    h = Harness(SimConfig(vehicle_id=1))
+    h.client.send(h.client.mav.mission_request_list_encode(1, 1, 0))
+    h.run(0.02)
+    assert [m.count for m in h.client.of_type("MISSION_COUNT")] == [0]

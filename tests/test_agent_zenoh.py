@@ -1,0 +1,147 @@
+"""The agent on real Zenoh sessions (loopback): a follower fed by a scripted parent publisher computes
+exactly the u_i of agent.controller from the same inputs; only parents' keys are heard; liveliness;
+the lastcmd queryable used by late joiners."""
+
+from __future__ import annotations
+
+import json
+import time
+import uuid
+
+import pytest
+import zenoh
+
+from agent import wire
+from agent.bus import ZenohBus, alive_key, cmd_key, state_key
+from agent.clock import ManualClock
+from agent.command import make_command
+from agent.controller import VehicleController
+from agent.loop import Agent
+from agent.mavlink_link import MavlinkLink
+from agent.mavlink_transport import memory_pair
+from agent.scenario import parse_scenario
+from tests.test_agent_fakepx4 import FakePX4
+from tests.test_agent_lockstep import SCENARIO
+
+
+def cfg():
+    c = zenoh.Config()
+    c.insert_json5("mode", '"peer"')
+    c.insert_json5("listen/endpoints", '["tcp/127.0.0.1:0"]')
+    c.insert_json5("scouting/multicast/interface", '"lo"')
+    return c
+
+
+def wait(pred, timeout_s=3.0):
+    t_end = time.monotonic() + timeout_s
+    while time.monotonic() < t_end:
+        if pred():
+            return True
+        time.sleep(0.0005)
+    return False
+
+
+@pytest.fixture
+def fleet_name():
+    return f"t{uuid.uuid4().hex[:10]}"
+
+
+def test_follower_over_zenoh_computes_the_controllers_u(fleet_name):
+    sc = parse_scenario(SCENARIO.format(setpoint="accel").replace('fleet = "lockstep"', f'fleet = "{fleet_name}"'))
+    clock = ManualClock(500.0)
+    a_end, b_end = memory_pair()
+    px = FakePX4(b_end, sysid=2, start=(1.0, 0.0, 0.0))
+    link = MavlinkLink(a_end, clock, sysid=2)
+    with zenoh.open(cfg()) as s_agent, zenoh.open(cfg()) as s_parent:
+        bus = ZenohBus(s_agent, fleet_name, 2, [1], clock)
+        agent = Agent(sc, 2, bus, clock, link, late_join=False)
+        pub1 = s_parent.declare_publisher(state_key(fleet_name, 1))
+        pub9 = s_parent.declare_publisher(state_key(fleet_name, 9))  # not a parent of 2
+        cmd_pub = s_parent.declare_publisher(cmd_key(fleet_name))
+        token = s_parent.liveliness().declare_token(alive_key(fleet_name, 1))
+        assert wait(lambda: pub1.matching_status.matching and cmd_pub.matching_status.matching)
+        assert not pub9.matching_status.matching  # the follower subscribes only to its parents
+        enc1, enc9 = wire.StateEncoder(1), wire.StateEncoder(9)
+        shadow = VehicleController(sc, 2)
+        dt = 0.02
+        compared, last_ctrl_t = [], None
+
+        def parent_pv(t):  # a scripted parent: moving at a constant velocity, 1 m up
+            return (0.3 * (t - 500.0), 0.1, 1.0), (0.3, 0.0, 0.0)
+
+        def step():
+            nonlocal last_ctrl_t
+            clock.advance(dt)
+            now = clock.now()
+            px.step(now)
+            p1, v1 = parent_pv(now)
+            pub9.put(enc9.encode(now, (0.0, 0.0, 0.0), (0.0, 0.0, 0.0)))
+            pub1.put(enc1.encode(now, p1, v1, None, "FORMATION"))
+            assert wait(lambda: len(bus._states) >= 1)  # delivered (signal, not a sleep)
+            agent.tick(now)
+            if agent.phase == "FORMATION" and agent.last_command is not None:
+                d = 0.0 if last_ctrl_t is None else now - last_ctrl_t
+                last_ctrl_t = now
+                ref = shadow.update(now - agent.start_t, link.p_world, link.v_world, {1: (p1, v1)}, d)
+                compared.append((agent.last_command, ref))
+
+        for _ in range(10):
+            step()
+        cmd_pub.put(wire.encode_command(make_command("takeoff", clock.now())))
+        for _ in range(200):
+            step()
+            if agent.phase == "READY":
+                break
+        assert agent.phase == "READY"
+        cmd_pub.put(wire.encode_command(make_command("start", clock.now(), start_in_s=0.6)))
+        for _ in range(150):
+            step()
+        assert agent.phase == "FORMATION" and len(compared) > 80
+        for got, ref in compared:
+            assert got.accel == pytest.approx(ref.accel, abs=1e-12)
+            assert got.integral == pytest.approx(ref.integral, abs=1e-12)
+        # The accel setpoints that reached the autopilot are those u_i, in NED.
+        px.step(clock.now())  # let the autopilot read the last tick's setpoint
+        last = px.setpoints[-1]
+        u = compared[-1][0].accel
+        assert (last.afx, last.afy, last.afz) == pytest.approx((u[1], u[0], -u[2]), abs=1e-5)
+        st = agent.status(clock.now())
+        assert st["comms"]["rejected"] == {} and st["comms"]["parents"] == {"ok": 1, "stale": 0, "lost": 0}
+        assert agent.nb.accepted >= 300
+        # Liveliness: the parent's token goes -> lost at once, lost_action applied.
+        token.undeclare()
+        assert wait(lambda: len(bus._alive) >= 1)
+        agent.tick(clock.now())
+        assert agent.nb.status_of(1, clock.now()) == "lost" and agent.degraded == "hold"
+        bus.close()
+
+
+def test_lastcmd_queryable_answers_late_joiners(fleet_name):
+    clock = ManualClock(10.0)
+    with zenoh.open(cfg()) as s1, zenoh.open(cfg()) as s2:
+        b1 = ZenohBus(s1, fleet_name, 1, [], clock)
+        b2 = ZenohBus(s2, fleet_name, 2, [1], clock)
+        assert wait(lambda: any(alive for _, alive in b2._alive))  # discovered
+        c = make_command("start", 10.0)
+        b1.set_last_command(wire.encode_command(c))
+        b2.set_last_command(b"mine")  # its own answer is not taken
+        b2.request_last_commands()
+        assert wait(lambda: b2.drain_last_commands()[1])
+        replies, done = b2.drain_last_commands()
+        assert done and [wire.decode_command(r, wire.Rejections()) for r in replies] == [c]
+        b1.close()
+        b2.close()
+
+
+def test_zenoh_config_defaults_are_loopback(tmp_path):
+    from agent.bus import zenoh_config
+    from agent.scenario import Network
+
+    c = zenoh_config(Network())
+    assert json.loads(c.get_json("listen/endpoints")) == ["tcp/127.0.0.1:0"]
+    assert json.loads(c.get_json("scouting/multicast/interface")) == "lo"
+    assert json.loads(c.get_json("mode")) == "peer"
+    f = tmp_path / "z.json5"
+    f.write_text('{ mode: "client", connect: { endpoints: ["tcp/127.0.0.1:7999"] } }')
+    c2 = zenoh_config(Network(), str(f))
+    assert json.loads(c2.get_json("mode")) == "client"

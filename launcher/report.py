@@ -7,8 +7,9 @@ Status-derived figures (the agents' own measurements):
                        the last status before the start to the last one in the phase); a per-state "sat"
                        flag, when the states carry one, wins
   failsafe             the first failsafe a vehicle's statuses report anywhere in the run, else null
-  comms.state_age_ms   p50: median of the agents' p50s over the phase; p99: the worst p99; max: the worst max.
-                       Without statuses, the recorder's own receive-time minus sender-t ages stand in.
+  comms.state_age_ms   p50: median of the agents' p50s over the phase; p99: the worst p99; max: the worst max;
+                       only agents with parents count (a leader hears no states). Without statuses,
+                       the recorder's own receive-time minus sender-t ages stand in.
   comms.rejected       the sum over agents of their largest reported total of rejected messages (whole run)
   loop                 rate_hz: mean over agents of the median reported rate in the phase; jitter_ms_p99:
                        the worst reported; deadline_misses: sum of the largest reported counts (whole run).
@@ -109,8 +110,10 @@ def first_failsafe(run: RunData, vid: int) -> str | None:
 def comms_figures(run: RunData, win: tuple[float, float] | None) -> dict:
     a, b = win if win is not None else (-math.inf, math.inf)
     p50s, p99s, maxs, rejected = [], [], [], 0
-    for lst in run.statuses.values():
-        for s in _in(lst, a, b):
+    for vid, lst in run.statuses.items():
+        # An agent without parents (a leader) hears no states: its ages are placeholders, not measurements.
+        hears = bool(run.scenario.parents(vid)) if vid in run.scenario.ids else False
+        for s in (_in(lst, a, b) if hears else []):
             age = _get(s, "comms", "state_age_ms")
             if isinstance(age, dict):
                 p50s += [age["p50"]] if _num(age.get("p50")) else []

@@ -1,0 +1,116 @@
+"""formation-sim as the user sees it: config errors are one line + exit 2; signals exit 0 promptly."""
+
+from __future__ import annotations
+
+import signal
+import socket
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+from pymavlink.dialects.v20 import common as mavlink
+
+from sim.config import SimConfigError, parse_sim_config
+from sim.testing import free_udp_port
+
+GOOD = """
+name = "t"
+duration = 10.0
+takeoff_altitude = 1.5
+[sim]
+physics_rate_hz = 500
+offboard_loss_action = "land"
+[[vehicles]]
+id = 1
+role = "virtual"
+[[vehicles]]
+id = 2
+role = "follower"
+start = [1.0, 2.0, 0.0]
+start_yaw_deg = 45.0
+origin = [0.5, 0.5, 0.0]
+disturbance = { thrust_scale = 1.03, wind = [1, 0, 0], ground_effect = true }
+model = { mass_kg = 1.5, inertia_kg_m2 = [0.02, 0.02, 0.03] }
+"""
+
+
+def test_parse_reads_what_the_sim_needs():
+    cfg = parse_sim_config(GOOD, 2, "s.toml")
+    assert cfg.takeoff_altitude_m == 1.5
+    assert cfg.start_enu_m == (1.0, 2.0, 0.0) and cfg.origin_enu_m == (0.5, 0.5, 0.0)
+    assert cfg.settings.physics_rate_hz == 500 and cfg.settings.offboard_loss_action == "land"
+    assert cfg.disturbance.thrust_scale == 1.03 and cfg.disturbance.wind_enu_m_s == (1.0, 0.0, 0.0)
+    assert cfg.model.mass_kg == 1.5 and cfg.model.inertia_kg_m2 == (0.02, 0.02, 0.03)
+    assert cfg.model.k_thrust == 5.84e-6  # untouched defaults
+
+
+@pytest.mark.parametrize(("edit", "vid", "message"), [
+    (("physics_rate_hz = 500", "physics_rate = 500"), 2, "s.toml: sim.physics_rate: unknown key"),
+    (("physics_rate_hz = 500", 'physics_rate_hz = "fast"'), 2, "s.toml: sim.physics_rate_hz: expected a finite"),
+    (('offboard_loss_action = "land"', 'offboard_loss_action = "rtl"'), 2, "sim.offboard_loss_action: must be"),
+    (("mass_kg = 1.5", "mass_kg = -1"), 2, "s.toml: vehicles[1].model.mass_kg: must be > 0"),
+    (("mass_kg = 1.5", "masskg = 1.5"), 2, "vehicles[1].model.masskg: unknown key"),
+    (("thrust_scale = 1.03", "thrust_scale = true"), 2, "vehicles[1].disturbance.thrust_scale: expected"),
+    (("", ""), 1, "s.toml: vehicles[0].role: vehicle 1 is a virtual leader"),
+    (("", ""), 7, "s.toml: vehicles: no vehicle with id 7"),
+])
+def test_config_errors_name_file_and_key(edit, vid, message):
+    text = GOOD.replace(*edit) if edit[0] else GOOD
+    with pytest.raises(SimConfigError) as exc:
+        parse_sim_config(text, vid, "s.toml")
+    assert message in str(exc.value)
+    assert "\n" not in str(exc.value)
+
+
+def _run_sim(*args, timeout=10.0):
+    return subprocess.run([sys.executable, "-m", "sim.main", *args], capture_output=True, text=True,
+                          timeout=timeout)
+
+
+def test_cli_bad_input_is_one_line_and_exit_2(tmp_path: Path):
+    bad = tmp_path / "bad.toml"
+    bad.write_text(GOOD.replace("physics_rate_hz = 500", "physics_rate = 500"))
+    cases = [
+        (["--scenario", str(bad), "--id", "2"], f"{bad}: sim.physics_rate: unknown key"),
+        (["--scenario", str(tmp_path / "missing.toml"), "--id", "2"], "no such file"),
+        (["--scenario", str(bad), "--id", "x"], "--id"),
+        (["--scenario", str(bad)], "--id"),
+        (["--scenario", str(bad), "--id", "2", "--speed", "0"], "speed"),
+    ]
+    for args, needle in cases:
+        r = _run_sim(*args)
+        assert r.returncode == 2, (args, r.stderr)
+        lines = r.stderr.strip().splitlines()
+        assert len(lines) == 1 and needle in lines[0] and "Traceback" not in r.stderr, (args, r.stderr)
+
+
+@pytest.mark.parametrize("sig", [signal.SIGTERM, signal.SIGINT])
+def test_signal_exits_0_within_1_s(tmp_path: Path, sig):
+    scen = tmp_path / "s.toml"
+    scen.write_text(GOOD)
+    client_port = free_udp_port()
+    sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    sock.bind(("127.0.0.1", client_port))
+    sock.settimeout(5.0)
+    proc = subprocess.Popen([sys.executable, "-m", "sim.main", "--scenario", str(scen), "--id", "2",
+                             "--bind", f"127.0.0.1:{free_udp_port()}", "--remote", f"127.0.0.1:{client_port}"],
+                            stderr=subprocess.PIPE, text=True)
+    try:
+        data, _ = sock.recvfrom(2048)  # it is up and talking: the first HEARTBEAT
+        mav = mavlink.MAVLink(None)
+        first = mav.parse_buffer(data)[0]
+        assert first.get_type() == "HEARTBEAT" and first.get_srcSystem() == 2
+        t0 = time.monotonic()
+        proc.send_signal(sig)
+        rc = proc.wait(timeout=5.0)
+        assert rc == 0
+        assert time.monotonic() - t0 < 1.0
+        assert "Traceback" not in proc.stderr.read()
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait()
+        proc.stderr.close()
+        sock.close()

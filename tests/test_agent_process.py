@@ -1,0 +1,225 @@
+"""formation-agent as real processes: bad input -> exit 2 on one line; a fleet of agents + the real
+formation-sim over UDP and Zenoh flown with send_command; SIGINT / SIGTERM -> hold or land, exit < 2 s."""
+
+from __future__ import annotations
+
+import os
+import signal
+import socket
+import subprocess
+import sys
+import threading
+import time
+import uuid
+
+import pytest
+import zenoh
+
+from agent import wire
+from agent.clock import RunClock
+from agent.command import send_command
+from agent.mavlink_transport import open_transport
+from tests.test_agent_fakepx4 import FakePX4
+
+SCEN = """
+name = "proc"
+fleet = "{fleet}"
+duration = 30.0
+takeoff_altitude = 1.0
+[control]
+k = 1.4
+gamma = 1.2
+zeta = 0.15
+rate_hz = 50
+[formation]
+centre = {{ type = "static", position = [0, 0, 0] }}
+[[vehicles]]
+id = 1
+role = "virtual"
+[[vehicles]]
+id = 2
+slot = [0.5, 0.0, 1.0]
+start = [0.5, 0.0, 0.0]
+[[vehicles]]
+id = 3
+slot = [-0.5, 0.0, 1.0]
+start = [-0.5, 0.3, 0.0]
+[[edges]]
+from = 1
+to = 2
+[[edges]]
+from = 2
+to = 3
+"""
+
+
+def free_udp_port() -> int:
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+@pytest.fixture
+def fleet(tmp_path):
+    name = f"p{uuid.uuid4().hex[:10]}"
+    path = tmp_path / "proc.toml"
+    path.write_text(SCEN.format(fleet=name))
+    return name, str(path)
+
+
+@pytest.fixture
+def spawn():
+    procs: list[subprocess.Popen] = []
+
+    def start(args, **kw):
+        p = subprocess.Popen(args, stdout=subprocess.PIPE, stderr=subprocess.PIPE, start_new_session=True, **kw)
+        procs.append(p)
+        return p
+
+    yield start
+    for p in procs:  # no process left behind, whatever happened
+        if p.poll() is None:
+            os.killpg(p.pid, signal.SIGKILL)
+        p.wait(timeout=5)
+
+
+def agent_cmd(path, vid, *extra):
+    return [sys.executable, "-m", "agent.main", "--scenario", path, "--id", str(vid), *extra]
+
+
+class Watcher:
+    """Latest status per vehicle over Zenoh (the operator's view)."""
+
+    def __init__(self, session, fleet):
+        self.latest: dict[int, dict] = {}
+        self.cv = threading.Condition()
+        self.sub = session.declare_subscriber(f"formation/{fleet}/vehicle/*/status", self._on)
+
+    def _on(self, sample):
+        m = wire.decode_status(sample.payload.to_bytes())
+        if m is not None:
+            with self.cv:
+                self.latest[m["id"]] = m
+                self.cv.notify_all()
+
+    def wait(self, pred, timeout_s):
+        t_end = time.monotonic() + timeout_s
+        with self.cv:
+            while not pred(self.latest):
+                left = t_end - time.monotonic()
+                if left <= 0:
+                    brief = {k: (v["phase"], v["mode"], v["failsafe"]) for k, v in self.latest.items()}
+                    raise AssertionError(f"timeout; statuses: {brief}")
+                self.cv.wait(min(left, 0.05))
+            return dict(self.latest)
+
+
+def zcfg():
+    c = zenoh.Config()
+    c.insert_json5("mode", '"peer"')
+    c.insert_json5("listen/endpoints", '["tcp/127.0.0.1:0"]')
+    c.insert_json5("scouting/multicast/interface", '"lo"')
+    return c
+
+
+@pytest.mark.parametrize("argv,needle", [
+    (["--scenario", "nope.toml", "--id", "2"], "no such file"),
+    (["--scenario", "{path}", "--id", "42"], "no vehicle with id 42"),
+    (["--scenario", "{path}", "--id", "x"], "invalid int value"),
+    (["--scenario", "{path}", "--id", "2", "--mavlink", "udpin:nowhere"], "expected HOST:PORT"),
+    (["--scenario", "{path}", "--id", "2", "--speed", "-1"], "speed must be"),
+    (["--scenario", "{path}", "--id", "2", "--set", "control.gamma=-1"], "control.gamma"),
+    (["--scenario", "{path}", "--id", "2", "--zenoh", "/nonexistent.json5"], "--zenoh"),
+    (["--id", "2"], "required"),
+])
+def test_bad_input_is_one_line_and_exit_2(fleet, argv, needle):
+    _, path = fleet
+    r = subprocess.run([sys.executable, "-m", "agent.main", *[a.format(path=path) for a in argv]],
+                       capture_output=True, text=True, timeout=20)
+    assert r.returncode == 2, r.stderr
+    lines = r.stderr.strip().splitlines()
+    assert len(lines) == 1 and needle in lines[0] and "Traceback" not in r.stderr
+
+
+def run_fake_px4(port, stop, **kw):
+    tr = open_transport(f"udpout:127.0.0.1:{port}")
+    px = FakePX4(tr, **kw)
+    clock = RunClock()
+
+    def loop():
+        while not stop.is_set():
+            px.step(clock.now())
+            time.sleep(0.004)
+        tr.close()
+
+    th = threading.Thread(target=loop, daemon=True)
+    th.start()
+    return px, th
+
+
+@pytest.mark.parametrize("sig,on_exit,mode", [(signal.SIGINT, "hold", "LOITER"), (signal.SIGTERM, "land", "LAND")])
+def test_signal_hands_over_and_exits_within_2s(fleet, spawn, sig, on_exit, mode):
+    name, path = fleet
+    port = free_udp_port()
+    stop = threading.Event()
+    px, th = run_fake_px4(port, stop, sysid=2, start=(0.5, 0.0, 0.0))
+    try:
+        with zenoh.open(zcfg()) as s:
+            w = Watcher(s, name)
+            p = spawn(agent_cmd(path, 2, "--mavlink", f"udpin:127.0.0.1:{port}", "--on-exit", on_exit))
+            w.wait(lambda st: st.get(2, {}).get("ready"), 10.0)
+            r = send_command(name, "takeoff", expect=[2], zenoh_config_obj=zcfg())
+            assert r.missing == () and r.acked == {2: "ok"}
+            w.wait(lambda st: st[2]["phase"] == "READY", 10.0)
+            assert px.mode == "LOITER" and px.armed
+            px.mode = "OFFBOARD"  # pretend it is flying the formation
+            n_cmds = len(px.commands)
+            t0 = time.monotonic()
+            p.send_signal(sig)
+            p.wait(timeout=5)
+            dt = time.monotonic() - t0
+            assert p.returncode == 0, p.stderr.read().decode()
+            assert dt < 2.0
+            assert px.mode == mode and len(px.commands) > n_cmds
+            w.wait(lambda st: st[2]["phase"] in ("READY", "LANDING"), 1.0)
+            # Its session closed: the liveliness token is gone.
+            assert list(s.liveliness().get(f"formation/{name}/vehicle/2/alive", timeout=0.5)) == []
+    finally:
+        stop.set()
+        th.join(timeout=2)
+
+
+def test_fleet_with_real_formation_sim(fleet, spawn):
+    """Virtual leader + two followers (agents) + two formation-sim processes, all over UDP and Zenoh."""
+    name, path = fleet
+    epoch, speed = time.time(), 1.0
+    clock_args = ["--speed", str(speed), "--epoch", repr(epoch)]
+    spawn(agent_cmd(path, 1, *clock_args))
+    for vid in (2, 3):
+        pa, ps = free_udp_port(), free_udp_port()
+        spawn([sys.executable, "-m", "sim.main", "--scenario", path, "--id", str(vid), "--bind",
+               f"127.0.0.1:{ps}", "--remote", f"127.0.0.1:{pa}", *clock_args])
+        spawn(agent_cmd(path, vid, "--mavlink", f"udpin:127.0.0.1:{pa}", *clock_args))
+    clock = RunClock(speed, epoch)
+    with zenoh.open(zcfg()) as s:
+        w = Watcher(s, name)
+        w.wait(lambda st: all(st.get(i, {}).get("ready") for i in (1, 2, 3)), 15.0)
+        r = send_command(name, "takeoff", expect=[1, 2, 3, 9], zenoh_config_obj=zcfg(), clock=clock)
+        assert r.missing == (9,) and r.acked == {1: "ok", 2: "ok", 3: "ok"}  # 9 does not exist
+        w.wait(lambda st: all(st[i]["phase"] == "READY" for i in (1, 2, 3)), 20.0)
+        r = send_command(name, "start", start_in_s=2.0, zenoh_config_obj=zcfg(), clock=clock)
+        assert set(r.acked) == {1, 2, 3} and r.missing == ()
+        st = w.wait(lambda st: all(st[i]["phase"] == "FORMATION" for i in (1, 2, 3)), 10.0)
+        assert all(st[i]["start_t"] == r.command.start_t for i in (1, 2, 3))
+        time.sleep(4.0)  # fly the formation for a while (a flight, not a synchronisation)
+        st = w.wait(lambda st: st[3]["formation_t"] and st[3]["formation_t"] > 4.0, 5.0)
+        for i in (2, 3):
+            c = st[i]["comms"]
+            assert c["parents"] == {"ok": 1, "stale": 0, "lost": 0} and c["rejected"] == {}
+            assert c["state_age_ms"]["p50"] < 10.0, c
+            assert st[i]["mode"] == "OFFBOARD" and st[i]["armed"] and st[i]["failsafe"] is None
+            assert 45.0 < st[i]["loop"]["rate_hz"] < 55.0, st[i]["loop"]
+        print("\nstatus 3:", st[3]["comms"], st[3]["loop"])
+        r = send_command(name, "land", zenoh_config_obj=zcfg(), clock=clock)
+        assert r.missing == ()
+        w.wait(lambda st: all(st[i]["phase"] == "LANDED" for i in (1, 2, 3)), 20.0)

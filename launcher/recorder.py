@@ -10,7 +10,8 @@ Two front ends share one `Recorder` (decode, derive, write; single-threaded):
     once its subscriber is declared (the launcher and the tests wait for it).
   - `InProcessRecorder` for the lockstep `--inproc` mode, fed directly: `rec.write(key, payload, log_time_s)`.
 With a scenario, the recorder also writes the formation error, each vehicle's tracking error and a Foxglove
-3D scene at `derived_period_s` of run time, from the latest state of each vehicle (sample and hold).
+3D scene every `derived_period_s` of state time, from the latest state of each vehicle (sample and hold),
+one control tick late so that all vehicles' states of a tick are in; times are the states' own t.
 Layout and durability of the file: launcher/logfile.py.
 """
 
@@ -45,6 +46,7 @@ from launcher.metrics import edge_errors_now
 
 DERIVED_PERIOD_S = 0.05  # run-clock period of /formation/error and /vehicle/<id>/error (20 Hz)
 SCENE_PERIOD_S = 0.1  # run-clock period of /scene and /tf (10 Hz)
+TICK_EPS_S = 1e-6  # states closer in t than this belong to one control tick
 POLL_S = 0.1  # the writer's queue wait: also the granularity of the flush timer and of the stop check
 
 
@@ -59,6 +61,11 @@ def split_key(key: str) -> tuple[str, int | None]:
     if len(parts) == 3 and parts[2] == "cmd":
         return "cmd", None
     return "other", None
+
+
+def _next_grid(t_s: float, period_s: float) -> float:
+    """The next multiple of period_s after t_s: a fixed grid, so the rate does not alias with the sample rate."""
+    return (math.floor(t_s / period_s + 1e-6) + 1.0) * period_s
 
 
 class Recorder:
@@ -85,6 +92,7 @@ class Recorder:
         self.phases: dict[int, str] = {}
         self.start_t: float | None = None
         self._next_derived_t = -math.inf
+        self._latest_t = -math.inf  # the newest state t seen (sender's run clock), s
         self._next_scene_t = -math.inf
         self.undecoded = 0
         self.written = 0
@@ -107,10 +115,16 @@ class Recorder:
         if kind == "state":
             self.log.write(state_topic(vid), m, log_time_s, pub_t)
             p = m.get("p")
-            if isinstance(p, list | tuple) and len(p) == 3 and all(isinstance(x, int | float) for x in p):
+            if (pub_t is not None and isinstance(p, list | tuple) and len(p) == 3
+                    and all(isinstance(x, int | float) for x in p)):
+                # A state newer than all so far opens a new control tick: the previous tick is complete
+                # (every vehicle's state of it is in), so derive from it before this one overwrites it.
+                if (math.isfinite(self._latest_t) and pub_t > self._latest_t + TICK_EPS_S
+                        and self._latest_t >= self._next_derived_t):
+                    self._derive(self._latest_t)
+                self._latest_t = max(self._latest_t, pub_t)
                 self.positions[vid] = (float(p[0]), float(p[1]), float(p[2]))
                 self.phases[vid] = str(m.get("phase", ""))
-            self._derive(log_time_s)
         elif kind == "status":
             self.log.write(status_topic(vid), m, log_time_s, pub_t)
             st = m.get("start_t")
@@ -133,9 +147,10 @@ class Recorder:
     # ---------------------------------------------------------------------------------------- derived
 
     def _derive(self, t_s: float) -> None:
-        if self.scenario is None or t_s < self._next_derived_t:
+        """Derived topics at state time t_s from the latest state of every vehicle (sample and hold)."""
+        if self.scenario is None:
             return
-        self._next_derived_t = t_s + self.derived_period_s
+        self._next_derived_t = _next_grid(t_s, self.derived_period_s)
         sc, plan = self.scenario, self.plan
         ft = t_s - self.start_t if self.start_t is not None else 0.0
         pos = dict(self.positions)
@@ -157,7 +172,7 @@ class Recorder:
                     "t": t_s, "formation_t": ft, "tracking_error_m": math.dist(p, pd),
                     "altitude_error_m": abs(p[2] - pd[2]), "p": list(p), "p_desired": list(pd)}, t_s)
         if t_s >= self._next_scene_t:
-            self._next_scene_t = t_s + self.scene_period_s
+            self._next_scene_t = _next_grid(t_s, self.scene_period_s)
             virtual = {v.id for v in sc.vehicles if v.role == "virtual"}
             self.log.write(SCENE_TOPIC, scene.scene_update(t_s, pos, desired, self.phases,
                                                            [(e.parent, e.child) for e in sc.edges], virtual), t_s)

@@ -3,6 +3,8 @@ takeoff -> formation -> land, late join, hold, goto. `Fleet` is reused by test_a
 
 from __future__ import annotations
 
+from pathlib import Path
+
 import pytest
 
 from agent import wire
@@ -12,7 +14,7 @@ from agent.command import make_command
 from agent.loop import Agent
 from agent.mavlink_link import MavlinkLink
 from agent.mavlink_transport import memory_pair
-from agent.scenario import parse_scenario
+from agent.scenario import load_scenario, parse_scenario
 from tests.test_agent_fakepx4 import FakePX4
 
 SCENARIO = """
@@ -50,8 +52,8 @@ to = 3
 
 
 class Fleet:
-    def __init__(self, setpoint="attitude", overrides=(), ids=None, t0=1000.0):
-        self.sc = parse_scenario(SCENARIO.format(setpoint=setpoint), "lockstep.toml", list(overrides))
+    def __init__(self, setpoint="attitude", overrides=(), ids=None, t0=1000.0, scenario=None):
+        self.sc = scenario or parse_scenario(SCENARIO.format(setpoint=setpoint), "lockstep.toml", list(overrides))
         self.clock = ManualClock(t0)
         self.hub = MemoryHub(self.sc.fleet, self.clock)
         self.dt = 1.0 / self.sc.control.rate_hz
@@ -211,3 +213,15 @@ def test_late_agent_joins_the_fleet_in_formation():
     assert f.agents[3].formation_time(f.clock.now()) == pytest.approx(f.agents[2].formation_time(f.clock.now()))
     f.run(8.0)
     assert f.tracking_error(3) < 0.1
+
+
+def test_real_leader_eq14_and_orbiting_followers():
+    """exp2: a leader vehicle flying the shuttle with eq. 14, followers orbiting it (time-varying slots)."""
+    sc = load_scenario(Path(__file__).parent.parent / "scenarios" / "exp2-orbit.toml", ["fleet=exp2lockstep"])
+    f = Fleet(scenario=sc)
+    f.fly_to_formation(settle_s=15.0)
+    assert f.agents[1].role == "leader" and f.px[1].mode == "OFFBOARD"
+    assert f.tracking_error(1) < 0.05  # the fake PX4 has no disturbance: eq. 14 tracks the shuttle
+    for vid in (2, 3, 4):
+        assert f.tracking_error(vid) < 0.1, (vid, f.tracking_error(vid))
+    assert {v: f.agents[v].nb.counts(f.clock.now())["ok"] for v in (2, 3, 4)} == {2: 2, 3: 1, 4: 1}

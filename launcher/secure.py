@@ -17,12 +17,12 @@ listed is denied (`default_permission: "deny"`), including every member whose CN
               declare_subscriber  .../vehicle/<parent>/state, formation/<f>/cmd
               declare_liveliness_subscriber, liveliness_query  .../vehicle/<parent>/alive
               query          formation/<f>/vehicle/*/lastcmd       (late join)
-              receives: its parents' state and alive tokens, cmd, the lastcmd replies, queries to its own
-              lastcmd, and the declarations of subscribers to its own keys (publisher matching).
+              receives: its parents' state and alive tokens, cmd, the lastcmd replies and queries.
   operator    put            formation/<f>/cmd
               declare_subscriber  .../vehicle/*/status, .../vehicle/*/state; query .../vehicle/*/lastcmd;
               liveliness subscriber/query on .../vehicle/*/alive
   recorder    declare_subscriber  formation/<f>/** (and nothing else: it may only listen)
+  everyone    receives the fleet's subscriber / queryable declarations (see access_control)
 
 Private keys stay in their files (the configs hold paths, mode 0600 files); nothing here reads or prints
 them.
@@ -72,7 +72,6 @@ def vehicle_rules(fleet: str, vid: int, parents: Iterable[int]) -> list[dict]:
         _rule(f"{p}-replies", "egress", ["reply"], [lastcmd_all]),
         # a late joiner's query arrives with its own key expression (vehicle/*/lastcmd), not this vehicle's
         _rule(f"{p}-queries", "egress", ["query"], [lastcmd_all]),
-        _rule(f"{p}-matching", "egress", ["declare_subscriber", "declare_queryable"], [own, lastcmd_all]),
     ]
     if parent_alive:
         rules += [_rule(f"{p}-live-sub", "ingress", ["declare_liveliness_subscriber", "liveliness_query"],
@@ -92,7 +91,6 @@ def operator_rules(fleet: str) -> list[dict]:
         _rule("op-recv", "egress", ["put"], watch),
         _rule("op-replies", "egress", ["reply"], [f"{f}/vehicle/*/lastcmd"]),
         _rule("op-live-recv", "egress", ["liveliness_token"], [f"{f}/vehicle/*/alive"]),
-        _rule("op-matching", "egress", ["declare_subscriber"], [f"{f}/cmd"]),
     ]
 
 
@@ -118,6 +116,14 @@ def access_control(fleet: str, parents: Mapping[int, Iterable[int]]) -> dict:
         member(keys.vehicle_cn(vid), vehicle_rules(fleet, vid, parents[vid]))
     member(OPERATOR_CN, operator_rules(fleet))
     member(RECORDER_CN, recorder_rules(fleet))
+    # Every member learns the fleet's subscriber and queryable declarations (metadata, never data): a
+    # client only sends a put for which it knows a matching subscriber, so without this a forged put would
+    # simply stay in the forger's process. With it the forgery really reaches the router and is dropped
+    # there (the router logs "unauthorized to Put (ingress)"), and publishers' matching status works.
+    rules.append(_rule("fleet-declarations", "egress", ["declare_subscriber", "declare_queryable"],
+                       [f"formation/{fleet}/**"]))
+    policies.append({"id": "p-fleet-declarations", "rules": ["fleet-declarations"],
+                     "subjects": [s["id"] for s in subjects]})
     return {"enabled": True, "default_permission": "deny", "rules": rules, "subjects": subjects,
             "policies": policies}
 

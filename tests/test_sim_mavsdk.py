@@ -87,6 +87,10 @@ def test_discovery_and_telemetry_on_the_ground(drone):
     assert tel.armed() is False
     assert wait_for(lambda: tel.landed_state() == LandedState.ON_GROUND, 5.0)
     assert tel.in_air() is False
+    # MAVSDK reports NaN until the first message of a stream arrives after the first query.
+    assert wait_for(lambda: not math.isnan(tel.position().latitude_deg), 3.0)
+    assert wait_for(lambda: not math.isnan(tel.attitude_quaternion().w), 3.0)
+    assert wait_for(lambda: not math.isnan(ned(tel)[0][0]), 3.0)
     pos = tel.position()
     lat0, lon0 = 47.397742, 8.545594
     assert pos.latitude_deg == pytest.approx(lat0 + math.degrees(0.3 / 6378137.0), abs=2e-7)

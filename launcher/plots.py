@@ -32,7 +32,7 @@ class Curves:
     label: str
     start_t: float  # the time axis' zero (run clock, s)
     tracks: dict[int, mx.Track]  # vehicles with a body
-    leader_xy: np.ndarray | None  # (N, 2) the (virtual) leader's path
+    leader_xy: np.ndarray | None  # (N, 2) the virtual leader's path
     desired_z: dict[int, tuple[np.ndarray, np.ndarray]]  # vid -> (ft_s, z_d)
     error: mx.FormationErrorSeries | None
     convergence_ft_s: float | None
@@ -41,8 +41,13 @@ class Curves:
 
 
 def run_label(run: RunData) -> str:
-    c = run.scenario.control
-    return f"{run.run_dir.resolve().name}: zeta={c.zeta:g}" + ("" if c.zeta > 0 else " (no integral)")
+    from launcher.report import integral_action
+
+    sc = run.scenario
+    gains = f"zeta={sc.control.zeta:g}"
+    if any(v.role == "leader" for v in sc.vehicles):
+        gains += f", leader ki={sc.leader.ki:g}"
+    return f"{run.run_dir.resolve().name}: {gains}" + ("" if integral_action(sc) else " (no integral)")
 
 
 def curves(run: RunData) -> Curves:
@@ -51,7 +56,7 @@ def curves(run: RunData) -> Curves:
     start = run.start_t if run.start_t is not None else rng[0]
     bodies = {v.id for v in sc.vehicles if v.role != "virtual"}
     tracks = {vid: tr for vid, tr in run.tracks.items() if vid in bodies and len(tr)}
-    heads = [v for v in sc.vehicles if v.role in ("virtual", "leader")]
+    heads = [v for v in sc.vehicles if v.role == "virtual"]  # a real leader is drawn as a vehicle
     leader_xy = None
     if heads:
         hid = heads[0].id
@@ -99,7 +104,7 @@ def plot_xy(runs: list[Curves], path: Path) -> Path:
         ls, a = ("-", 1.0) if n == 0 else ("--", 0.7)
         if c.leader_xy is not None:
             ax.plot(c.leader_xy[:, 0], c.leader_xy[:, 1], ls, color="0.5", lw=1.0, alpha=a,
-                    label="leader" if n == 0 else None)
+                    label="virtual leader" if n == 0 else None)
             ax.plot(*c.leader_xy[-1], "*", color="0.5", ms=9, alpha=a)
         for vid, tr in sorted(c.tracks.items()):
             col = tuple(colour(vid)[k] for k in "rgb")

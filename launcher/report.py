@@ -182,6 +182,11 @@ def stability_figures(run: RunData) -> dict:
 # ---------------------------------------------------------------------------------------------- report
 
 
+def integral_action(sc) -> bool:
+    """Integral action anywhere in the loop: the followers' zeta (eq. 12) or a real leader's ki (eq. 14)."""
+    return sc.control.zeta > 0 or (any(v.role == "leader" for v in sc.vehicles) and sc.leader.ki > 0)
+
+
 def report_from_run(run: RunData) -> dict:
     sc = run.scenario
     fe, conv, _ = formation_figures(run)
@@ -198,7 +203,7 @@ def report_from_run(run: RunData) -> dict:
                               "altitude_error_final_m": _r(errs.altitude_error_final_m),
                               "saturated_fraction": _r(saturated_fraction(run, vid, win)),
                               "failsafe": first_failsafe(run, vid)}
-    return {"scenario": sc.name, "integral": sc.control.zeta > 0, "duration_s": sc.duration,
+    return {"scenario": sc.name, "integral": integral_action(sc), "duration_s": sc.duration,
             "formation_error_m": fe, "convergence_time_s": conv, "vehicles": vehicles,
             "comms": comms_figures(run, win), "loop": loop_figures(run, win), "stability": stability_figures(run)}
 

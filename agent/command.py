@@ -15,7 +15,8 @@ import uuid
 from dataclasses import dataclass
 
 from agent import wire
-from agent.bus import alive_key, cmd_key, status_key, vid_from_key, zenoh_config
+from agent.bus import alive_key, cmd_key, status_key, vid_from_key
+from agent.bus import zenoh_config as make_zenoh_config
 from agent.clock import clock_from_args
 
 START_IN_S = 3.0  # default lead time of `start`: every agent must have it before formation t = 0
@@ -48,19 +49,19 @@ def make_command(cmd: str, now: float, *, start_in_s: float = START_IN_S, start_
 
 
 def send_command(fleet: str, cmd: str, *, start_in_s: float = START_IN_S, start_t: float | None = None,
-                 target=None, duration: float | None = None, to=None, expect=None, zenoh_config_obj=None,
+                 target=None, duration: float | None = None, to=None, expect=None, zenoh_config=None,
                  network=None, config_file: str | None = None, clock=None, timeout_s: float = 1.0,
                  discover_s: float = 1.0) -> CommandResult:
     """Broadcast one command and wait up to timeout_s for the acks. Blocking; for tools, not agents.
 
     expect: vehicle ids that must ack (default: every agent whose liveliness token is seen within
-    discover_s). Zenoh config: `zenoh_config_obj` (a zenoh.Config), else `config_file` / `network` as for
+    discover_s). Zenoh config: `zenoh_config` (a zenoh.Config), else `config_file` / `network` as for
     the agents. clock: the run clock (default: FORMATION_SPEED / FORMATION_EPOCH or real time).
     """
     import zenoh
 
     clock = clock or clock_from_args()
-    cfg = zenoh_config_obj if zenoh_config_obj is not None else zenoh_config(network, config_file)
+    cfg = zenoh_config if zenoh_config is not None else make_zenoh_config(network, config_file)
     acked: dict[int, str] = {}
     alive: set[int] = set()
     cid_box: list[str] = []

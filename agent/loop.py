@@ -312,8 +312,11 @@ class Agent:
             self.failsafe = None
             self._enter(Phase.READY, now)
         elif now - self._phase_t > TAKEOFF_TIMEOUT_S:
-            self.failsafe = "takeoff_timeout"
-            self._hold(now)
+            if airborne:
+                self._hold(now, failsafe="takeoff_timeout")
+            else:
+                self.failsafe = "takeoff_timeout"
+                self._enter(Phase.IDLE, now)
 
     def _prepare_formation(self, now: float) -> None:
         """READY with a start pending: pre-stream, ask OFFBOARD, enter FORMATION at start_t."""

@@ -168,7 +168,7 @@ def test_signal_hands_over_and_exits_within_2s(fleet, spawn, sig, on_exit, mode)
             w = Watcher(s, name)
             p = spawn(agent_cmd(path, 2, "--mavlink", f"udpin:127.0.0.1:{port}", "--on-exit", on_exit))
             w.wait(lambda st: st.get(2, {}).get("ready"), 10.0)
-            r = send_command(name, "takeoff", expect=[2], zenoh_config_obj=zcfg())
+            r = send_command(name, "takeoff", expect=[2], zenoh_config=zcfg())
             assert r.missing == () and r.acked == {2: "ok"}
             w.wait(lambda st: st[2]["phase"] == "READY", 10.0)
             assert px.mode == "LOITER" and px.armed
@@ -204,10 +204,10 @@ def test_fleet_with_real_formation_sim(fleet, spawn):
     with zenoh.open(zcfg()) as s:
         w = Watcher(s, name)
         w.wait(lambda st: all(st.get(i, {}).get("ready") for i in (1, 2, 3)), 15.0)
-        r = send_command(name, "takeoff", expect=[1, 2, 3, 9], zenoh_config_obj=zcfg(), clock=clock)
+        r = send_command(name, "takeoff", expect=[1, 2, 3, 9], zenoh_config=zcfg(), clock=clock)
         assert r.missing == (9,) and r.acked == {1: "ok", 2: "ok", 3: "ok"}  # 9 does not exist
         w.wait(lambda st: all(st[i]["phase"] == "READY" for i in (1, 2, 3)), 20.0)
-        r = send_command(name, "start", start_in_s=2.0, zenoh_config_obj=zcfg(), clock=clock)
+        r = send_command(name, "start", start_in_s=2.0, zenoh_config=zcfg(), clock=clock)
         assert set(r.acked) == {1, 2, 3} and r.missing == ()
         st = w.wait(lambda st: all(st[i]["phase"] == "FORMATION" for i in (1, 2, 3)), 10.0)
         assert all(st[i]["start_t"] == r.command.start_t for i in (1, 2, 3))
@@ -220,6 +220,6 @@ def test_fleet_with_real_formation_sim(fleet, spawn):
             assert st[i]["mode"] == "OFFBOARD" and st[i]["armed"] and st[i]["failsafe"] is None
             assert 45.0 < st[i]["loop"]["rate_hz"] < 55.0, st[i]["loop"]
         print("\nstatus 3:", st[3]["comms"], st[3]["loop"])
-        r = send_command(name, "land", zenoh_config_obj=zcfg(), clock=clock)
+        r = send_command(name, "land", zenoh_config=zcfg(), clock=clock)
         assert r.missing == ()
         w.wait(lambda st: all(st[i]["phase"] == "LANDED" for i in (1, 2, 3)), 20.0)

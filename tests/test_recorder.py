@@ -80,6 +80,28 @@ def test_inprocess_recorder_derives_formation_error_and_feeds_the_report(tmp_pat
     assert rep["vehicles"]["3"]["altitude_error_final_m"] == pytest.approx(spec.b_m, abs=1e-6)
 
 
+def test_channels_use_foxglove_schema_names_and_fields(tmp_path):
+    """Foxglove picks panels by schema name; the entity fields are those of its published JSON schemas."""
+    spec = SyntheticRun(duration_s=2.0)
+    (tmp_path / "scenario.toml").write_text(spec.scenario_text())
+    with InProcessRecorder(tmp_path / "log.mcap", tmp_path / "scenario.toml") as rec:
+        _feed_synthetic(rec, spec)
+    with open(tmp_path / "log.mcap", "rb") as f:
+        summary = make_reader(f).get_summary()
+    by_topic = {c.topic: (c.message_encoding, summary.schemas[c.schema_id]) for c in summary.channels.values()}
+    assert by_topic["/scene"][0] == "json" and by_topic["/scene"][1].name == "foxglove.SceneUpdate"
+    assert by_topic["/tf"][1].name == "foxglove.FrameTransforms"
+    assert by_topic["/formation/error"][1].encoding == "jsonschema"
+    ent = next(e for e in read_log(tmp_path / "log.mcap").topic("/scene")[-1].data["entities"]
+               if e["id"] == "vehicle_2")
+    assert {"timestamp", "frame_id", "id", "lifetime", "frame_locked", "spheres", "cubes", "texts"} <= set(ent)
+    sphere = ent["spheres"][0]
+    assert set(sphere) == {"pose", "size", "color"} and set(sphere["pose"]) == {"position", "orientation"}
+    assert set(ent["timestamp"]) == {"sec", "nsec"} and ent["frame_id"] == "world"
+    last = read_log(tmp_path / "log.mcap").topic("/vehicle/2/state")[-1].data["p"]
+    assert [sphere["pose"]["position"][k] for k in "xyz"] == pytest.approx(last, abs=0.05)
+
+
 # --------------------------------------------------------------------------------------- real process
 
 

@@ -211,8 +211,7 @@ def test_fleet_with_real_formation_sim(fleet, spawn):
         assert set(r.acked) == {1, 2, 3} and r.missing == ()
         st = w.wait(lambda st: all(st[i]["phase"] == "FORMATION" for i in (1, 2, 3)), 10.0)
         assert all(st[i]["start_t"] == r.command.start_t for i in (1, 2, 3))
-        time.sleep(4.0)  # fly the formation for a while (a flight, not a synchronisation)
-        st = w.wait(lambda st: st[3]["formation_t"] and st[3]["formation_t"] > 4.0, 5.0)
+        st = w.wait(lambda st: st[3]["formation_t"] and st[3]["formation_t"] > 4.0, 8.0)  # fly a while
         for i in (2, 3):
             c = st[i]["comms"]
             assert c["parents"] == {"ok": 1, "stale": 0, "lost": 0} and c["rejected"] == {}
@@ -223,3 +222,54 @@ def test_fleet_with_real_formation_sim(fleet, spawn):
         r = send_command(name, "land", zenoh_config=zcfg(), clock=clock)
         assert r.missing == ()
         w.wait(lambda st: all(st[i]["phase"] == "LANDED" for i in (1, 2, 3)), 20.0)
+
+
+def test_link_against_formation_sim_process(fleet, spawn):
+    """The MAVLink link alone against the real simulator: arm, takeoff, OFFBOARD, land."""
+    from pymavlink.dialects.v20 import common as mav
+
+    from agent.mavlink_link import AUTO_LAND, AUTO_LOITER, OFFBOARD, MavlinkLink
+    from agent.mavlink_transport import UdpIn
+
+    _, path = fleet
+    agent_end = UdpIn("127.0.0.1", 0)
+    ps = free_udp_port()
+    spawn([sys.executable, "-m", "sim.main", "--scenario", path, "--id", "2", "--bind", f"127.0.0.1:{ps}",
+           "--remote", f"127.0.0.1:{agent_end.port}"])
+    clock = RunClock()
+    link = MavlinkLink(agent_end, clock, sysid=2, origin=(0.0, 0.0, 0.0))
+
+    def until(pred, timeout_s, stream=False):
+        t_end = time.monotonic() + timeout_s
+        while time.monotonic() < t_end:
+            now = clock.now()
+            link.poll(now)
+            if stream:
+                link.send_accel((0.0, 0.0, 0.0), now)
+            if pred():
+                return True
+            time.sleep(0.01)
+        raise AssertionError(f"timeout: mode {link.mode_name} armed {link.armed} landed {link.landed_state}")
+
+    try:
+        until(lambda: link.telemetry_ok(clock.now()), 10.0)
+        assert link.target_system == 2
+        assert link.p_world == pytest.approx((0.5, 0.0, 0.0), abs=0.05)  # the scenario's start, world ENU
+        link.arm()
+        until(lambda: link.armed, 3.0)
+        link.takeoff(1.0)
+        until(lambda: link.result(mav.MAV_CMD_NAV_TAKEOFF) is not None, 3.0)
+        assert link.result(mav.MAV_CMD_NAV_TAKEOFF) == mav.MAV_RESULT_ACCEPTED
+        until(lambda: link.mode == AUTO_LOITER and link.in_air and link.last_hb_t > link.results[22][1], 15.0)
+        assert link.p_world[2] == pytest.approx(1.0, abs=0.2)
+        until(lambda: False if link.sent_setpoints < 30 else True, 2.0, stream=True)  # pre-stream
+        link.set_mode(OFFBOARD)
+        until(lambda: link.result(mav.MAV_CMD_DO_SET_MODE) is not None, 3.0, stream=True)
+        assert link.result(mav.MAV_CMD_DO_SET_MODE) == mav.MAV_RESULT_ACCEPTED
+        until(lambda: link.mode == OFFBOARD, 1.0, stream=True)
+        link.land()
+        until(lambda: link.mode == AUTO_LAND, 3.0)
+        until(lambda: link.landed_state == 1, 20.0)
+        assert link.p_world[2] == pytest.approx(0.0, abs=0.1)
+    finally:
+        link.close()

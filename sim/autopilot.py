@@ -18,7 +18,7 @@ import math
 from dataclasses import dataclass, replace
 
 from sim.attitude_control import AttitudeController, AttitudeGains, q_to_euler
-from sim.commander import Commander, Params
+from sim.commander import MODE_NAMES, Commander, Params
 from sim.config import SimConfig
 from sim.frames import enu_to_ned, ned_to_enu, q_ned_frd_to_enu_flu, yaw_enu_to_ned
 from sim.link import Link
@@ -149,7 +149,7 @@ class SimAutopilot:
 
     @property
     def mode_name(self) -> str:
-        from sim.commander import MODE_NAMES
+        """PX4 / MAVSDK name of the current mode: Hold, Takeoff, Land, Return, Offboard."""
         return MODE_NAMES.get(self.commander.mode, str(self.commander.mode))
 
     # ------------------------------------------------------------------------------ local frame
@@ -193,7 +193,7 @@ class SimAutopilot:
         yaw = self.yaw()
         com.tick(t, pos, yaw, self.plant.on_ground)
         self.telemetry.flush_statustext()
-        req = com.request(pos, yaw)
+        req = com.request(pos, yaw, self.dt_pos)
         self.rates_direct = None
         self.yaw_rate_ff = 0.0
         if req.kind in ("off", "idle"):

@@ -192,7 +192,8 @@ class Commander:
             elif not self.took_off and now_s - self.t_armed >= self.p.disarm_preflight_s:
                 self._disarm("Disarmed by auto preflight disarming")
 
-    def request(self, pos, yaw) -> Request:
+    def request(self, pos, yaw, dt_s: float = 0.0) -> Request:
+        """Control request for the next outer-loop period of dt_s seconds."""
         if not self.armed:
             return Request("off")
         mode = self.mode
@@ -201,7 +202,14 @@ class Commander:
             if isinstance(sp, AttitudeSetpoint):
                 return Request("attitude", att=sp)
             if isinstance(sp, LocalSetpoint):
-                yaw_sp = sp.yaw if sp.yaw == sp.yaw else self.hold_yaw
+                if sp.yaw == sp.yaw:
+                    yaw_sp = sp.yaw
+                else:
+                    # No yaw: hold the heading at entry, or move it at the requested yaw rate (as PX4).
+                    if sp.yaw_rate == sp.yaw_rate:
+                        y = self.hold_yaw + sp.yaw_rate * dt_s
+                        self.hold_yaw = math.atan2(math.sin(y), math.cos(y))
+                    yaw_sp = self.hold_yaw
                 return Request("local", pos=sp.pos, vel=sp.vel, acc=sp.acc, yaw=yaw_sp, yaw_rate=sp.yaw_rate)
             return Request("idle")
         if mode == TAKEOFF:

@@ -6,7 +6,7 @@ problem is one `SimConfigError` whose message names the file and the key; `forma
 one line and exits 2.
 
 World frame ENU (x east, y north, z up), metres. Per-vehicle keys read:
-  start = [x, y, z]            initial position on the ground, world, m
+  start = [x, y, z]            initial position on the ground, world, m (the ground plane is at this z)
   start_yaw_deg                initial heading, degrees from world x (east) towards y (north)
   origin = [x, y, z]           world point of the autopilot's local NED origin (where its EKF started)
   disturbance = {...}          thrust_scale (true / modelled thrust), mass_scale (true / modelled mass;
@@ -285,3 +285,7 @@ def load_sim_config(path: str | Path, vehicle_id: int) -> SimConfig:
     except (OSError, UnicodeDecodeError) as exc:
         raise SimConfigError(f"{p}: cannot read: {exc}") from None
     return parse_sim_config(text, vehicle_id, str(p))
+
+
+# The launcher checks a scenario's simulator sections before it starts anything under this name.
+load_vehicle_config = load_sim_config

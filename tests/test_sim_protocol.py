@@ -214,3 +214,44 @@ def test_mission_list_is_empty():
     h.client.send(h.client.mav.mission_request_list_encode(1, 1, 0))
     h.run(0.02)
     assert [m.count for m in h.client.of_type("MISSION_COUNT")] == [0]
+
+
+def test_gcs_link_gets_its_own_telemetry_and_acks():
+    from sim.autopilot import SimAutopilot
+    from sim.clock import ManualClock
+    from sim.testing import Client
+    from sim.transport import MemoryTransport
+
+    clock = ManualClock(50.0)
+    sim_a, off_end = MemoryTransport.pair()
+    sim_b, gcs_end = MemoryTransport.pair()
+    ap = SimAutopilot(SimConfig(vehicle_id=4), sim_a, clock, gcs_transport=sim_b)
+    offboard, gcs = Client(off_end, 4), Client(gcs_end, 4, system_id=255, component_id=190)
+    gcs.command(ARM, 1)
+    for _ in range(100):
+        clock.advance(0.01)
+        ap.advance(clock.now())
+        offboard.poll()
+        gcs.poll()
+    assert [m.result for m in gcs.of_type("COMMAND_ACK")] == [0] and not offboard.of_type("COMMAND_ACK")
+    for c in (offboard, gcs):
+        assert len(c.of_type("HEARTBEAT")) == 1 and len(c.of_type("LOCAL_POSITION_NED")) == pytest.approx(50, abs=1)
+    assert ap.truth.armed
+
+
+def test_yaw_rate_with_local_setpoints_turns_the_heading():
+    h = Harness(SimConfig(vehicle_id=1))
+    h.arm_and_takeoff()
+    c = h.client
+    mask = 0x1F8 | 0x400  # position only + yaw rate (yaw ignored)
+
+    def send(hh):
+        hh.client.send(c.mav.set_position_target_local_ned_encode(
+            0, 1, 1, 1, mask, 0.0, 0.0, -1.0, 0, 0, 0, 0, 0, 0, 0.0, math.radians(20.0)))
+
+    yaw0 = h.ap.yaw()
+    send(h)
+    c.command(SET_MODE, 1, 6, 0)
+    h.run(3.0, 0.02, send)
+    turned = math.degrees(h.ap.yaw() - yaw0)
+    assert turned == pytest.approx(60.0, abs=6.0)

@@ -42,6 +42,51 @@ def cmd_launch(args) -> int:
         force=args.force, overwrite=args.overwrite, port_offset=args.port_offset, quiet=args.quiet))
 
 
+def cmd_cmd(args) -> int:
+    from agent.clock import clock_from_args
+    from agent.command import send_command
+
+    network = None
+    fleet = args.fleet
+    if args.scenario:
+        sc = load_scenario(args.scenario)
+        network, fleet = sc.network, args.fleet or sc.fleet
+    target = None
+    if args.command == "goto":
+        if args.target is None:
+            return _fail("goto needs --target X,Y,Z")
+        try:
+            target = tuple(float(x) for x in args.target.split(","))
+        except ValueError:
+            target = ()
+        if len(target) != 3:
+            return _fail(f"--target: expected X,Y,Z in metres, got {args.target!r}")
+    try:
+        clock = clock_from_args(args.speed, args.epoch)
+    except ValueError as exc:
+        return _fail(str(exc))
+    res = send_command(fleet or "demo", args.command, start_in_s=args.start_in, target=target,
+                       duration=args.duration, to=args.to, expect=args.expect, network=network,
+                       config_file=args.zenoh, clock=clock, timeout_s=args.timeout)
+    acked = ", ".join(f"{v}: {r}" for v, r in sorted(res.acked.items())) or "nobody"
+    print(f"{args.command} ({res.cid}) acked by {acked}")
+    if res.missing:
+        print(f"formation: no ack within {args.timeout:g} s from vehicle(s) {', '.join(map(str, res.missing))}",
+              file=sys.stderr)
+        return 1
+    if not res.expected:
+        print("formation: no agent of this fleet is alive", file=sys.stderr)
+        return 1
+    return 0
+
+
+def _ids(text: str) -> list[int]:
+    try:
+        return [int(x) for x in text.split(",") if x.strip()]
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected ids like 2,3,4, got {text!r}") from None
+
+
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="formation", description="Distributed multirotor formation control.")
     sub = p.add_subparsers(dest="command", required=True)
@@ -65,6 +110,20 @@ def build_parser() -> argparse.ArgumentParser:
     la.add_argument("--port-offset", type=int, default=0, help="shift every MAVLink UDP port (runs side by side)")
     la.add_argument("--quiet", action="store_true", help="no live view")
     la.set_defaults(func=cmd_launch)
+    cm = sub.add_parser("cmd", help="broadcast an operator command to a fleet and report who acknowledged")
+    cm.add_argument("command", choices=("takeoff", "start", "land", "hold", "goto"))
+    cm.add_argument("--fleet", help="fleet name (default: the scenario's, else demo)")
+    cm.add_argument("--scenario", help="take the fleet name and [network] from this scenario")
+    cm.add_argument("--zenoh", metavar="CONFIG", help="Zenoh JSON5 config file")
+    cm.add_argument("--target", metavar="X,Y,Z", help="goto: world ENU position of the virtual leader, m")
+    cm.add_argument("--duration", type=float, help="goto: seconds for the move")
+    cm.add_argument("--start-in", type=float, default=3.0, help="start: seconds ahead of now (default 3)")
+    cm.add_argument("--to", type=_ids, help="only these vehicles act, e.g. 2,3")
+    cm.add_argument("--expect", type=_ids, help="vehicles that must ack (default: every live agent)")
+    cm.add_argument("--timeout", type=float, default=1.0, help="seconds to wait for acks (default 1)")
+    cm.add_argument("--speed", type=float, help="run clock speed (FORMATION_SPEED)")
+    cm.add_argument("--epoch", type=float, help="run clock epoch (FORMATION_EPOCH)")
+    cm.set_defaults(func=cmd_cmd)
     r = sub.add_parser("report", help="recompute DIR/report.json from DIR/log.mcap + DIR/scenario.toml and print it")
     r.add_argument("dir", help="run directory")
     r.add_argument("--no-write", action="store_true", help="print only, leave DIR/report.json as it is")

@@ -220,18 +220,28 @@ def finish(sc: Scenario, out: Path, timeline: Timeline, view) -> int:
     view.close()
     from launcher.plots import make_plots
     from launcher.report import write_report
+    from launcher.rundata import RunError
 
-    report = write_report(out)
-    make_plots(out)
-    fe = report.get("formation_error_m", {})
-    print(f"formation error final {fe.get('final', float('nan')):.3f} m (rms {fe.get('rms', float('nan')):.3f}, "
-          f"max {fe.get('max', float('nan')):.3f}); convergence {report.get('convergence_time_s')} s")
+    try:
+        report = write_report(out)
+        make_plots(out)
+    except RunError as exc:
+        print(f"formation: error: {exc}", file=sys.stderr)
+        return 1
+    fe = report.get("formation_error_m") or {}
+    print(f"formation error final {_m(fe.get('final'))} (rms {_m(fe.get('rms'))}, max {_m(fe.get('max'))}); "
+          f"convergence {report.get('convergence_time_s')} s")
     for vid, v in sorted(report.get("vehicles", {}).items(), key=lambda kv: int(kv[0])):
-        print(f"  vehicle {vid}: tracking {v.get('tracking_error_final_m', float('nan')):.3f} m, altitude "
-              f"{v.get('altitude_error_final_m', float('nan')):.3f} m, saturated "
-              f"{100 * v.get('saturated_fraction', 0.0):.1f} %, failsafe {v.get('failsafe')}")
+        sat = v.get("saturated_fraction")
+        print(f"  vehicle {vid}: tracking {_m(v.get('tracking_error_final_m'))}, altitude "
+              f"{_m(v.get('altitude_error_final_m'))}, saturated {'-' if sat is None else f'{100 * sat:.1f} %'}, "
+              f"failsafe {v.get('failsafe')}")
     print(f"log {out / 'log.mcap'}  report {out / 'report.json'}  plots {out / 'plots'}")
     return 0
+
+
+def _m(x) -> str:
+    return "-" if x is None else f"{x:.3f} m"
 
 
 def make_view(sc: Scenario, quiet: bool = False):

@@ -35,7 +35,7 @@ World frame ENU (x east, y north, z up), metres. Per-vehicle keys read:
   telemetry_rate_hz [50]       LOCAL_POSITION_NED and ATTITUDE_QUATERNION default rate
   offboard_loss_timeout_s [1.0]   PX4 COM_OF_LOSS_T
   offboard_loss_action ["hold"]   "hold" | "land" (PX4 COM_OBL_RC_ACT 5 / 4)
-  mpc_thr_hover [vehicle hover_thrust, else 0.5]   PX4 MPC_THR_HOVER
+  mpc_thr_hover [vehicle hover_thrust, else control.hover_thrust, else 0.5]   PX4 MPC_THR_HOVER
   hover_thrust_estimator [true]   PX4 MPC_USE_HTE
   tilt_max_deg [45]            PX4 MPC_TILTMAX_AIR
   takeoff_speed_m_s [1.5]      PX4 MPC_TKO_SPEED
@@ -263,7 +263,11 @@ def parse_sim_config(text: str, vehicle_id: int, source: str = "<scenario>") -> 
     v = _Table(vraw, f"vehicles[{index}]", source)
     if vraw.get("role", "follower") == "virtual":
         raise v.fail("role", f"vehicle {vehicle_id} is a virtual leader: there is nothing to simulate")
+    # The scenario's hover thrust is PX4's MPC_THR_HOVER: per vehicle, else [control], else PX4's 0.5.
     hover = v.number("hover_thrust", 0.0, lo=0.05, hi=0.95) if "hover_thrust" in vraw else None
+    control = raw.get("control", {})
+    if hover is None and isinstance(control, dict) and "hover_thrust" in control:
+        hover = _Table(control, "control", source).number("hover_thrust", 0.0, lo=0.05, hi=0.95)
     model = _model(_Table(vraw.get("model", {}), f"{v.where}.model", source))
     dist = _disturbance(_Table(vraw.get("disturbance", {}), f"{v.where}.disturbance", source))
     settings = _settings(_Table(raw.get("sim", {}), "sim", source), hover)

@@ -114,3 +114,13 @@ def test_signal_exits_0_within_1_s(tmp_path: Path, sig):
             proc.wait()
         proc.stderr.close()
         sock.close()
+
+
+def test_mpc_thr_hover_follows_the_scenario_hover_thrust():
+    assert parse_sim_config(GOOD, 2).settings.mpc_thr_hover == 0.5  # PX4 default
+    with_control = GOOD.replace("[sim]", "[control]\nhover_thrust = 0.47\n[sim]")
+    assert parse_sim_config(with_control, 2).settings.mpc_thr_hover == 0.47
+    per_vehicle = with_control.replace("start_yaw_deg = 45.0", "start_yaw_deg = 45.0\nhover_thrust = 0.45")
+    assert parse_sim_config(per_vehicle, 2).settings.mpc_thr_hover == 0.45
+    explicit = per_vehicle.replace("physics_rate_hz = 500", "physics_rate_hz = 500\nmpc_thr_hover = 0.4")
+    assert parse_sim_config(explicit, 2).settings.mpc_thr_hover == 0.4

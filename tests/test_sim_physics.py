@@ -145,3 +145,26 @@ def test_yaw_step_turns_towards_the_setpoint():
     assert next(i for i, y in enumerate(log) if y >= 0.632 * 30.0) * 0.01 < 0.6
     assert max(log) < 30.0 * 1.25
     assert log[-1] == pytest.approx(30.0, abs=1.0)
+
+
+def test_allocator_desaturates_by_reducing_thrust_first():
+    from sim.rate_control import PITCH, ROLL, allocate_desaturated
+
+    out = allocate_desaturated(0.95, 0.2, 0.0, 0.0)
+    assert all(0.0 <= o <= 1.0 for o in out)
+    # Roll fully delivered, collective reduced to make room (airmode off: thrust gives way first).
+    assert sum(o * r for o, r in zip(out, ROLL, strict=True)) / 2.0 == pytest.approx(0.2, abs=1e-9)
+    assert sum(out) / 4.0 < 0.95
+    assert sum(o * p for o, p in zip(out, PITCH, strict=True)) == pytest.approx(0.0, abs=1e-9)
+
+
+def test_garbage_bytes_never_stop_the_vehicle():
+    h = _flying()
+    import random
+
+    rng = random.Random(7)
+    for _ in range(50):
+        h.client.transport.send(bytes(rng.randrange(256) for _ in range(rng.randrange(1, 300))))
+    h.run(0.5, 0.02, lambda hh: hh.client.attitude(level_q(), HOVER))
+    assert h.ap.mode_name == "Offboard" and h.ap.truth.armed
+    assert abs(h.ap.truth.velocity_m_s[2]) < 0.1

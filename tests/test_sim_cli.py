@@ -124,3 +124,58 @@ def test_mpc_thr_hover_follows_the_scenario_hover_thrust():
     assert parse_sim_config(per_vehicle, 2).settings.mpc_thr_hover == 0.45
     explicit = per_vehicle.replace("physics_rate_hz = 500", "physics_rate_hz = 500\nmpc_thr_hover = 0.4")
     assert parse_sim_config(explicit, 2).settings.mpc_thr_hover == 0.4
+
+
+def test_process_failsafe_fires_1_0_to_1_5_s_after_the_last_setpoint(tmp_path: Path):
+    """The same rule as the lockstep test, through UDP on the wall clock."""
+    from sim.testing import Client, level_q
+
+    scen = tmp_path / "s.toml"
+    scen.write_text(GOOD)
+    client_port, sim_port = free_udp_port(), free_udp_port()
+    sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    sock.bind(("127.0.0.1", client_port))
+    proc = subprocess.Popen([sys.executable, "-m", "sim.main", "--scenario", str(scen), "--id", "2",
+                             "--bind", f"127.0.0.1:{sim_port}", "--remote", f"127.0.0.1:{client_port}"],
+                            stderr=subprocess.DEVNULL)
+
+    class _T:
+        def send(self, data):
+            sock.sendto(data, ("127.0.0.1", sim_port))
+
+        def recv(self):
+            out = []
+            sock.setblocking(False)
+            while True:
+                try:
+                    out.append(sock.recv(65535))
+                except BlockingIOError:
+                    return out
+
+    c = Client(_T(), 2)
+    try:
+        deadline = time.monotonic() + 10.0
+        while not c.of_type("HEARTBEAT") and time.monotonic() < deadline:
+            c.poll()
+            time.sleep(0.01)
+        c.command(mavlink.MAV_CMD_COMPONENT_ARM_DISARM, 1)
+        for i in range(30):  # 1.5 s of a 20 Hz stream (zero thrust: it stays on the ground, armed)
+            c.attitude(level_q(), 0.0)
+            if i == 5:
+                c.command(mavlink.MAV_CMD_DO_SET_MODE, 1, 6, 0)
+            c.poll()
+            time.sleep(0.05)
+        t_last = time.monotonic()
+        c.attitude(level_q(), 0.0)
+        fired = None
+        while fired is None and time.monotonic() < t_last + 3.0:
+            if any("Failsafe" in m.text for m in c.poll() if m.get_type() == "STATUSTEXT"):
+                fired = time.monotonic()
+            time.sleep(0.005)
+        acks = [(m.command, m.result) for m in c.of_type("COMMAND_ACK")]
+        assert acks == [(400, 0), (176, 0)]
+        assert fired is not None and 1.0 <= fired - t_last <= 1.5
+    finally:
+        proc.terminate()
+        proc.wait(timeout=5.0)
+        sock.close()

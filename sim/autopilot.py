@@ -15,7 +15,7 @@ and the commander + outer loop + telemetry at the position rate, until the next 
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, replace
+from dataclasses import dataclass
 
 from sim.attitude_control import AttitudeController, AttitudeGains, q_to_euler
 from sim.commander import MODE_NAMES, Commander, Params
@@ -181,9 +181,8 @@ class SimAutopilot:
     def params_changed(self, name: str) -> None:
         self.commander.p = self._commander_params()
         if name == "MPC_THR_HOVER":
-            self.hte.hover = self.params.get("MPC_THR_HOVER")
-        if name == "MPC_TILTMAX_AIR":
-            self.pos_gains = replace(self.pos_gains)  # tilt is read from the table each tick
+            self.hte.hover = self.params.get("MPC_THR_HOVER")  # the estimator restarts from the new value
+        # MPC_TILTMAX_AIR and MPC_USE_HTE are read from the table every outer tick.
 
     # ------------------------------------------------------------------------------ outer loop
     def _outer(self) -> None:

@@ -20,8 +20,6 @@ from sim.setpoints import (
     parse_local_target,
 )
 
-_BODY_NED_OFFSET = FRAME_BODY_NED
-
 
 class Handlers:
     def __init__(self, ap, telemetry):

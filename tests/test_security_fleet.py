@@ -22,7 +22,36 @@ from pathlib import Path
 import pytest
 
 ROOT = Path(__file__).resolve().parents[1]
-SCENARIO = ROOT / "tests" / "scenarios" / "short-triangle.toml"  # fleet "test": 1 virtual, 1->2, 2->3, 1->3
+SCENARIO_TOML = """
+name = "secure-triangle"
+fleet = "test"
+duration = 10.0
+takeoff_altitude = 1.0
+[control]
+k = 1.4
+gamma = 1.2
+zeta = 0.15
+[[vehicles]]
+id = 1
+role = "virtual"
+[[vehicles]]
+id = 2
+slot = [0.5, 0.5, 1.0]
+start = [1.0, 0.0, 0.0]
+[[vehicles]]
+id = 3
+slot = [-0.5, 0.5, 1.0]
+start = [-0.8, 0.2, 0.0]
+[[edges]]
+from = 1
+to = 2
+[[edges]]
+from = 2
+to = 3
+[[edges]]
+from = 1
+to = 3
+"""  # our own copy (fleet "test": 1 virtual, edges 1->2, 2->3, 1->3), independent of shared test scenarios
 FLEET = "test"
 ACL_TRACE = "zenoh::net::routing::interceptor::access_control=trace"
 
@@ -135,7 +164,9 @@ def fleet(tmp_path_factory):
     foreign = base / "foreign"  # a CA the fleet does not know, issuing a look-alike vehicle-2
     keys.init_ca(foreign)
     keys.issue(foreign, "vehicle-2")
-    sc = load_scenario(str(SCENARIO))
+    scenario = base / "scenario.toml"
+    scenario.write_text(SCENARIO_TOML)
+    sc = load_scenario(str(scenario))
     run = base / "run"
     cfgs = secure.prepare_secure_run(kd, sc, run)
     logs = base / "logs"
@@ -147,7 +178,7 @@ def fleet(tmp_path_factory):
                        {"RUST_LOG": ACL_TRACE})
         children.append(router)
         assert router.wait_line(lambda x: isinstance(x, str) and x.startswith("router ready"), 10), router.stderr()
-        agent1 = Child("agent-1", [py, "-m", "agent.main", "--scenario", str(SCENARIO), "--id", "1", "--zenoh",
+        agent1 = Child("agent-1", [py, "-m", "agent.main", "--scenario", str(scenario), "--id", "1", "--zenoh",
                                    str(cfgs["agent"][1]), "--speed", "1", "--epoch", repr(time.time())], logs)
         children.append(agent1)
         listener = Child("listener-3", [py, str(Path(__file__).resolve()), "listen", str(cfgs["agent"][3]), FLEET,

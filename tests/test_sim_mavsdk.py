@@ -19,7 +19,13 @@ import pytest
 mavsdk = pytest.importorskip("mavsdk")
 from mavsdk import ComponentType, Configuration, Mavsdk  # noqa: E402
 from mavsdk.plugins.action import Action  # noqa: E402
-from mavsdk.plugins.offboard import AccelerationNed, Attitude, Offboard  # noqa: E402
+from mavsdk.plugins.offboard import (  # noqa: E402
+    AccelerationNed,
+    Attitude,
+    Offboard,
+    PositionNedYaw,
+    VelocityNedYaw,
+)
 from mavsdk.plugins.telemetry import FlightMode, LandedState, Telemetry  # noqa: E402
 
 from sim.config import Model  # noqa: E402
@@ -170,6 +176,20 @@ def test_offboard_attitude_setpoints(drone):
     e_ = tel.attitude_euler()
     assert e_.roll_deg == pytest.approx(5.0, abs=0.5) and e_.pitch_deg == pytest.approx(0.0, abs=0.5)
     off.set_attitude(Attitude(0.0, 0.0, 0.0, HOVER))
+
+
+def test_offboard_velocity_then_position_setpoints(drone):
+    tel, off = drone["telemetry"], drone["offboard"]
+    (n0, e0, d0), _ = ned(tel)
+    off.set_velocity_ned(VelocityNedYaw(0.5, 0.0, 0.0, 0.0))  # 0.5 m/s north for 2 s
+    time.sleep(2.0 / SPEED)
+    (n, e, d), (vn, ve, vd) = ned(tel)
+    assert vn == pytest.approx(0.5, abs=0.08) and abs(ve) < 0.05 and abs(vd) < 0.05
+    assert n - n0 == pytest.approx(0.5 * 2.0 - 0.5 * 0.4, abs=0.3)  # minus about 0.4 s of spin-up
+    off.set_position_ned(PositionNedYaw(0.0, 0.0, -1.2, 90.0))  # and back, facing east
+    assert wait_for(lambda: math.dist(ned(tel)[0], (0.0, 0.0, -1.2)) < 0.05, 10.0 / SPEED)
+    assert wait_for(lambda: abs(tel.attitude_euler().yaw_deg - 90.0) < 2.0, 5.0 / SPEED)
+    assert tel.flight_mode() == FlightMode.OFFBOARD
 
 
 def test_land_and_auto_disarm(drone):

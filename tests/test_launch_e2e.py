@@ -1,0 +1,53 @@
+"""End to end as a user runs it: `formation launch` multi-process (agents, sims, recorder as real processes,
+Zenoh on loopback, MAVLink over UDP) and `--inproc`, judged from report.json; nothing left running."""
+
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+from tests.procutil import kill_all, pids_with
+
+ROOT = Path(__file__).resolve().parents[1]
+SHORT = ROOT / "tests" / "scenarios" / "short-triangle.toml"
+
+
+def launch(out: Path, *extra, timeout=240):
+    r = subprocess.run([sys.executable, "-m", "launcher.cli", "launch", str(SHORT), "--out", str(out), "--quiet",
+                        *map(str, extra)], cwd=ROOT, capture_output=True, text=True, timeout=timeout)
+    return r
+
+
+@pytest.mark.slow
+def test_multiprocess_short_formation_converges_and_cleans_up(tmp_path):
+    out = tmp_path / "mp"
+    marker = str(out / "scenario.toml")
+    try:
+        r = launch(out, "--speed", "3", "--port-offset", "200")
+        assert r.returncode == 0, r.stderr
+        rep = json.loads((out / "report.json").read_text())
+        assert rep["scenario"] == "short-triangle" and rep["integral"] is True and rep["duration_s"] == 16.0
+        assert rep["formation_error_m"]["final"] < 0.10
+        assert rep["convergence_time_s"] is not None and rep["convergence_time_s"] < 14.0
+        assert set(rep["vehicles"]) == {"2", "3"}
+        for v in rep["vehicles"].values():
+            assert v["altitude_error_final_m"] < 0.10 and v["failsafe"] is None
+        assert rep["stability"]["converges"] is True
+        assert rep["comms"]["rejected"] == 0 and rep["loop"]["rate_hz"] == pytest.approx(50.0, abs=1.0)
+        for name in ("xy.png", "altitude.png", "formation_error.png"):
+            assert (out / "plots" / name).stat().st_size > 10_000
+        assert (out / "log.mcap").stat().st_size > 50_000
+        assert pids_with(marker) == []  # every child is gone when the launcher returns
+    finally:
+        kill_all(marker)
+
+
+def test_inproc_short_formation_matches_closed_loop_expectations(tmp_path):
+    out = tmp_path / "ip"
+    r = launch(out, "--inproc")
+    assert r.returncode == 0, r.stderr
+    rep = json.loads((out / "report.json").read_text())
+    assert rep["formation_error_m"]["final"] < 0.10 and rep["convergence_time_s"] is not None
+    assert "formation error final" in r.stdout and "vehicle 2" in r.stdout

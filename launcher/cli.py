@@ -39,7 +39,8 @@ def cmd_launch(args) -> int:
 
     return run_launch(LaunchOptions(
         scenario=args.scenario, out=args.out, speed=args.speed, inproc=args.inproc, overrides=tuple(args.set),
-        force=args.force, overwrite=args.overwrite, port_offset=args.port_offset, quiet=args.quiet))
+        force=args.force, overwrite=args.overwrite, port_offset=args.port_offset, quiet=args.quiet,
+        secure=args.secure))
 
 
 def cmd_cmd(args) -> int:
@@ -109,6 +110,8 @@ def build_parser() -> argparse.ArgumentParser:
     la.add_argument("--overwrite", action="store_true", help="reuse a non-empty --out folder")
     la.add_argument("--port-offset", type=int, default=0, help="shift every MAVLink UDP port (runs side by side)")
     la.add_argument("--quiet", action="store_true", help="no live view")
+    la.add_argument("--secure", metavar="KEYS_DIR", help="mTLS + access control through a fleet router, with the "
+                    "keys of `formation keys` (docs/SECURITY.md)")
     la.set_defaults(func=cmd_launch)
     cm = sub.add_parser("cmd", help="broadcast an operator command to a fleet and report who acknowledged")
     cm.add_argument("command", choices=("takeoff", "start", "land", "hold", "goto"))

@@ -37,6 +37,7 @@ class LaunchOptions:
     overwrite: bool = False
     port_offset: int = 0  # shifts every MAVLink port (two runs side by side)
     quiet: bool = False
+    secure: str | None = None  # fleet keys folder: mTLS + access control through a fleet router
     extra_agent_args: tuple[str, ...] = field(default_factory=tuple)
 
 
@@ -93,25 +94,52 @@ def _check_sim_sections(raw: dict, source: str, sc: Scenario) -> None:
 class MultiProcessFleet:
     """FleetIO over real processes: children on the run clock, an Operator session for status and commands."""
 
-    def __init__(self, sc: Scenario, out: Path, opts: LaunchOptions, sup: Supervisor):
+    def __init__(self, sc: Scenario, out: Path, opts: LaunchOptions, sup: Supervisor, secure: dict | None = None):
         from agent.clock import RunClock
-        from launcher.operator import Operator
 
         self.sc, self.out, self.opts, self.sup = sc, out, opts, sup
+        self.secure = secure  # launcher.secure.prepare_secure_run's config paths, or None
         self.epoch = time.time()
         self.clock = RunClock(opts.speed, self.epoch)
-        self.operator = Operator(sc.fleet, self.clock, sc.network)
-        self.children_by_role: dict[str, list] = {"recorder": [], "sim": [], "agent": []}
+        self.operator = None
+        self.children_by_role: dict[str, list] = {"router": [], "recorder": [], "sim": [], "agent": []}
+
+    def _zenoh_args(self, member: str, vid: int | None = None) -> list[str]:
+        if self.secure is None:
+            return []
+        path = self.secure["agent"][vid] if member == "agent" else self.secure[member]
+        return ["--zenoh", str(path)]
+
+    def _start_router(self, py: str, env: dict) -> None:
+        """Secure runs go through one fleet router that holds the access-control policy (docs/SECURITY.md)."""
+        child = self.sup.spawn("router", [py, "-m", "launcher.secure", "router", str(self.secure["router"])], env)
+        self.children_by_role["router"].append(child)
+        deadline = time.monotonic() + 10.0
+        while time.monotonic() < deadline:
+            if "router ready" in child.log_path.read_text(errors="replace"):
+                return
+            if not child.alive():
+                break
+            time.sleep(0.05)
+        raise RunAborted(f"the fleet router did not come up: {tail(child.log_path, 1) or 'no output'}")
 
     def start_processes(self) -> None:
+        from launcher.operator import Operator
+
         py = sys.executable
         scen = str(self.out / "scenario.toml")
         env = {"FORMATION_EPOCH": repr(self.epoch), "FORMATION_SPEED": repr(self.opts.speed),
                "PYTHONUNBUFFERED": "1"}
         clock_args = ["--epoch", repr(self.epoch), "--speed", repr(self.opts.speed)]
+        if self.secure is not None:
+            self._start_router(py, env)
+            self.operator = Operator(self.sc.fleet, self.clock, zenoh_file=str(self.secure["operator"]))
+        else:
+            self.operator = Operator(self.sc.fleet, self.clock, self.sc.network)
         self.children_by_role["recorder"].append(self.sup.spawn(
             "recorder", [py, "-m", "launcher.recorder", "--fleet", self.sc.fleet, "--out",
-                         str(self.out / "log.mcap"), "--scenario", scen] + clock_args, env))
+                         str(self.out / "log.mcap"), "--scenario", scen] + clock_args
+            + self._zenoh_args("recorder"), env))
         off = self.opts.port_offset
         for v in self.sc.vehicles:
             n = v.id - 1
@@ -122,6 +150,7 @@ class MultiProcessFleet:
                                     "--remote", f"127.0.0.1:{AGENT_PORT_BASE + n + off}"] + clock_args, env))
             mav = v.mavlink or f"udpin:127.0.0.1:{AGENT_PORT_BASE + n + off}"
             argv = [py, "-m", "agent.main", "--scenario", scen, "--id", str(v.id)] + clock_args
+            argv += self._zenoh_args("agent", v.id)
             if v.role != "virtual":
                 argv += ["--mavlink", mav]
             self.children_by_role["agent"].append(self.sup.spawn(f"agent-{v.id}", argv + list(
@@ -135,7 +164,7 @@ class MultiProcessFleet:
         time.sleep(dt_s / self.opts.speed)
 
     def snapshot(self):
-        return self.operator.snapshot()
+        return self.operator.snapshot() if self.operator is not None else ({}, {})
 
     def send(self, cmd: str, **fields):
         return self.operator.send(cmd, **fields)
@@ -155,7 +184,9 @@ class MultiProcessFleet:
         self.sup.stop(self.children_by_role["agent"])
         self.sup.stop(self.children_by_role["sim"])
         self.sup.stop(self.children_by_role["recorder"], int_s=5.0)
-        self.operator.close()
+        if self.operator is not None:
+            self.operator.close()
+        self.sup.stop(self.children_by_role["router"])
 
 
 # ------------------------------------------------------------------------------------------ the command
@@ -167,6 +198,19 @@ def run_launch(opts: LaunchOptions) -> int:
     except LaunchError as exc:
         print(f"formation: error: {exc}", file=sys.stderr)
         return 2
+    secure_cfgs = None
+    if opts.secure:
+        if opts.inproc:
+            print("formation: error: --secure secures the network between processes; it has no meaning with "
+                  "--inproc", file=sys.stderr)
+            return 2
+        from launcher import keys, secure
+
+        try:
+            secure_cfgs = secure.prepare_secure_run(opts.secure, sc, out)
+        except keys.KeysError as exc:
+            print(f"formation: error: {exc}", file=sys.stderr)
+            return 2
     view = make_view(sc, quiet=opts.quiet)
     view.line(f"run {sc.name} -> {out} ({'in-process lockstep' if opts.inproc else 'multi-process'}, "
               f"speed {opts.speed:g}x)")
@@ -193,7 +237,7 @@ def run_launch(opts: LaunchOptions) -> int:
             raise KeyboardInterrupt
 
     try:
-        fleet = MultiProcessFleet(sc, out, opts, sup)
+        fleet = MultiProcessFleet(sc, out, opts, sup, secure_cfgs)
         fleet.start_processes()
         seq = Sequencer(sc, fleet, on_tick=view.update_fn(fleet))
         signal.signal(signal.SIGINT, on_sigint)

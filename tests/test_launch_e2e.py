@@ -51,3 +51,35 @@ def test_inproc_short_formation_matches_closed_loop_expectations(tmp_path):
     rep = json.loads((out / "report.json").read_text())
     assert rep["formation_error_m"]["final"] < 0.10 and rep["convergence_time_s"] is not None
     assert "formation error final" in r.stdout and "vehicle 2" in r.stdout
+
+
+@pytest.mark.slow
+def test_secure_launch_flies_over_mtls_through_the_fleet_router(tmp_path):
+    keys = tmp_path / "keys"
+    cli = [sys.executable, "-m", "launcher.cli", "keys"]
+    subprocess.run(cli + ["init", str(keys)], cwd=ROOT, check=True, capture_output=True)
+    for member in (["--vehicle", "1"], ["--vehicle", "2"], ["--vehicle", "3"], ["--operator"], ["--recorder"],
+                   ["--router"]):
+        subprocess.run(cli + ["issue", str(keys), *member], cwd=ROOT, check=True, capture_output=True)
+    out = tmp_path / "sec"
+    marker = str(out / "scenario.toml")
+    try:
+        r = launch(out, "--speed", "3", "--port-offset", "250", "--secure", keys)
+        assert r.returncode == 0, r.stderr
+        rep = json.loads((out / "report.json").read_text())
+        assert rep["formation_error_m"]["final"] < 0.10 and rep["comms"]["rejected"] == 0
+        configs = sorted(p.name for p in (out / "zenoh").iterdir())
+        assert configs == ["agent-1.json5", "agent-2.json5", "agent-3.json5", "operator.json5", "recorder.json5",
+                           "router.json5"]
+        assert all((out / "zenoh" / c).stat().st_mode & 0o077 == 0 for c in configs)
+        logs = "".join(p.read_text(errors="replace") for p in (out / "logs").iterdir())
+        assert "PRIVATE KEY" not in logs and "PRIVATE KEY" not in r.stdout + r.stderr
+    finally:
+        kill_all(marker)
+
+
+def test_secure_launch_without_keys_is_refused_before_anything_starts(tmp_path):
+    out = tmp_path / "nokeys"
+    r = launch(out, "--secure", tmp_path / "missing")
+    assert r.returncode == 2 and len(r.stderr.strip().splitlines()) == 1 and "keys missing" in r.stderr
+    assert not (out / "log.mcap").exists() and not (out / "logs").exists()

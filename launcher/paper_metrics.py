@@ -39,6 +39,14 @@ def mean_height_above_slot(run: RunData, vid: int, last_s: float = 5.0) -> float
     return float(np.nanmean(p[:, 2] - pd[:, 2]))
 
 
+def mean_horizontal_tracking_error(run: RunData, vid: int, t0_s: float, t1_s: float) -> float:
+    """Mean of ||(p_i - p_i^d)_xy|| over [t0, t1] formation time, m."""
+    ft = np.arange(t0_s, t1_s, GRID_S)
+    p = mx.interp_positions(run.tracks[vid], run.start_t + ft)
+    pd = mx.desired_positions(run.plan, vid, ft)
+    return float(np.nanmean(np.linalg.norm((p - pd)[:, :2], axis=1)))
+
+
 def horizontal_gap(a: RunData, b: RunData, vid: int, t0_s: float, t1_s: float) -> float:
     """Mean horizontal distance between the same vehicle's paths in two runs over [t0, t1] formation time."""
     ft = np.arange(t0_s, t1_s, GRID_S)

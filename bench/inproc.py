@@ -1,0 +1,52 @@
+"""Lockstep in-process mode speed: `python -m bench.inproc --vehicles N [--duration S] [--json]`.
+
+Runs the real `formation launch --inproc` machinery (InProcFleet + Sequencer: take-off, the formation phase,
+landing) on a generated N-vehicle scenario at 1 kHz physics and reports simulated seconds over wall seconds.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+from agent.scenario import load_scenario
+from bench.scenario_gen import write
+from launcher.inproc import InProcFleet
+from launcher.sequence import Sequencer
+
+
+def run(n: int, duration_s: float, rate_hz: float) -> dict:
+    with tempfile.TemporaryDirectory() as d:
+        path = Path(d) / "scenario.toml"
+        write(path, n, duration_s=duration_s, rate_hz=rate_hz)
+        sc = load_scenario(path)
+        fleet = InProcFleet(sc, path)
+        t0_sim = fleet.now()
+        w0 = time.perf_counter()
+        Sequencer(sc, fleet, poll_s=0.1).run()
+        wall = time.perf_counter() - w0
+        sim = fleet.now() - t0_sim
+    return {"vehicles": n, "sim_seconds": round(sim, 2), "wall_seconds": round(wall, 3),
+            "realtime_factor": round(sim / wall, 2)}
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(prog="python -m bench.inproc")
+    ap.add_argument("--vehicles", type=int, default=16)
+    ap.add_argument("--duration", type=float, default=20.0, help="formation phase, s (plus take-off/landing)")
+    ap.add_argument("--rate", type=float, default=50.0, help="control rate, Hz")
+    ap.add_argument("--json", action="store_true")
+    args = ap.parse_args(argv)
+    res = run(args.vehicles, args.duration, args.rate)
+    print(json.dumps(res) if args.json else
+          f"{res['vehicles']} vehicles: {res['sim_seconds']} s simulated in {res['wall_seconds']} s wall "
+          f"= {res['realtime_factor']}x real time")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -4,6 +4,15 @@ Keys (DESIGN.md): `formation/<fleet>/vehicle/<id>/state` | `/status` | `/alive` 
 `formation/<fleet>/cmd`, and `formation/<fleet>/vehicle/<id>/lastcmd`, a queryable through which every
 agent serves the last operator command it acts on, so that an agent started late can join the phase the
 fleet is in (it queries `formation/<fleet>/vehicle/*/lastcmd` at start and adopts the newest answer).
+`formation/<fleet>/vehicle/<id>/clock` is a queryable that answers the agent's run clock
+(`{"ver": 1, "id": int, "t": float}`): children ping their parents' clocks NTP-style (agent.clock
+.OffsetEstimator); the reply is timestamped on Zenoh's network thread as it arrives.
+
+QoS. State: congestion DROP (a late sample is worthless: latest-value semantics; the subscriber side keeps
+a bounded deque), express (no batching), priority REAL_TIME (above everything else). Status: DROP, priority
+DATA (it is repeated every 0.5 s, so a dropped one, ack included, is repaired by the next). Commands
+(agent.command): RELIABLE + BLOCK, priority INTERACTIVE_HIGH, acknowledged through the status. Logs and
+bulk traffic of other tools should stay at DATA_LOW or BACKGROUND.
 
 A vehicle hears its neighbourhood, not the fleet: it subscribes only to its parents' state keys and
 liveliness tokens (plus the command key). Zenoh callbacks never block: they append (receive time, bytes)
@@ -13,9 +22,12 @@ to bounded deques (latest-value semantics; the oldest falls off) that the contro
 from __future__ import annotations
 
 import json
+import math
 from collections import deque
 from collections.abc import Callable, Iterable
 from typing import Protocol
+
+import msgpack
 
 from agent.clock import Clock
 
@@ -39,6 +51,15 @@ def lastcmd_key(fleet: str, vid: int | str) -> str:
     return f"formation/{fleet}/vehicle/{vid}/lastcmd"
 
 
+def clock_key(fleet: str, vid: int | str) -> str:
+    return f"formation/{fleet}/vehicle/{vid}/clock"
+
+
+STATE_QOS = {"congestion": "DROP", "express": True, "priority": "REAL_TIME"}
+STATUS_QOS = {"congestion": "DROP", "express": False, "priority": "DATA"}
+CLOCK_PING_TIMEOUT_S = 0.5
+
+
 def cmd_key(fleet: str) -> str:
     return f"formation/{fleet}/cmd"
 
@@ -50,6 +71,24 @@ def vid_from_key(key: str) -> int | None:
         return int(parts[parts.index("vehicle") + 1])
     except (ValueError, IndexError):
         return None
+
+
+def _clock_reply(vid: int, t: float) -> bytes:
+    return msgpack.packb({"ver": 1, "id": vid, "t": t})
+
+
+def decode_clock_reply(data: bytes, vid: int) -> float | None:
+    """The remote run time in a clock reply from vehicle `vid`, or None (never raises)."""
+    try:
+        m = msgpack.unpackb(data, raw=False, strict_map_key=False)
+    except Exception:
+        return None
+    if not isinstance(m, dict) or m.get("ver") != 1 or m.get("id") != vid:
+        return None
+    t = m.get("t")
+    if isinstance(t, bool) or not isinstance(t, int | float) or not math.isfinite(t):
+        return None
+    return float(t)
 
 
 def _drain(q: deque) -> list:
@@ -91,6 +130,14 @@ class Bus(Protocol):
         """(answers so far, finished) of the last request."""
         ...
 
+    def ping_clocks(self) -> None:
+        """Ask every parent's clock queryable for its time (answers via `drain_clock_replies`)."""
+        ...
+
+    def drain_clock_replies(self) -> list[tuple[int, float, bytes, float]]:
+        """(parent id, our time when asked, its reply payload, our time when the reply arrived)."""
+        ...
+
     def close(self) -> None: ...
 
 
@@ -116,6 +163,15 @@ def zenoh_config(network=None, config_file: str | None = None):
     c.insert_json5("scouting/multicast/enabled", "true" if network.multicast else "false")
     if network.multicast:
         c.insert_json5("scouting/multicast/interface", json.dumps(network.multicast_interface))
+    lease_ms = getattr(network, "lease_ms", None)
+    if lease_ms is not None:  # how fast a silent (frozen, out of range) session is declared gone
+        c.insert_json5("transport/link/tx/lease", json.dumps(int(lease_ms)))
+        c.insert_json5("transport/link/tx/keep_alive", json.dumps(int(network.keep_alive)))
+    retry_ms = getattr(network, "connect_retry_ms", None)
+    if retry_ms is not None and network.connect:  # how soon a lost router / peer is dialled again
+        c.insert_json5("connect/retry", json.dumps({"period_init_ms": int(retry_ms),
+                                                    "period_max_ms": int(max(retry_ms, 1000)),
+                                                    "period_increase_factor": 1.5}))
     return c
 
 
@@ -142,7 +198,8 @@ class ZenohBus:
         # State: DROP (a late sample is worthless; never stall the loop), express (no batching delay).
         self.pub_state = session.declare_publisher(state_key(fleet, vid), congestion_control=cc.DROP,
                                                    express=True, priority=zenoh.Priority.REAL_TIME)
-        self.pub_status = session.declare_publisher(status_key(fleet, vid), congestion_control=cc.DROP)
+        self.pub_status = session.declare_publisher(status_key(fleet, vid), congestion_control=cc.DROP,
+                                                    express=False, priority=zenoh.Priority.DATA)
         self.token = session.liveliness().declare_token(alive_key(fleet, vid))
         self.subs = []
         for p in self.parents:
@@ -151,6 +208,9 @@ class ZenohBus:
                                                                      history=True))
         self.subs.append(session.declare_subscriber(cmd_key(fleet), self._on_cmd))
         self.queryable = session.declare_queryable(lastcmd_key(fleet, vid), self._on_query)
+        self._clock_replies: deque[tuple[int, float, bytes, float]] = deque(maxlen=64)
+        self.clock_queryable = session.declare_queryable(
+            clock_key(fleet, vid), zenoh.handlers.Callback(self._on_clock_query, indirect=False))
 
     # Callbacks run on Zenoh's threads: only take bytes and append (deque.append is atomic under the GIL).
     def _on_state_cb(self, parent: int) -> Callable:
@@ -173,6 +233,29 @@ class ZenohBus:
         data = self._last_cmd
         if data is not None:
             query.reply(lastcmd_key(self.fleet, self.vid), data)
+
+    def _on_clock_query(self, query) -> None:
+        query.reply(clock_key(self.fleet, self.vid), _clock_reply(self.vid, self.clock.now()))
+
+    def ping_clocks(self) -> None:
+        z, clock, out = self._z, self.clock, self._clock_replies
+        for p in self.parents:
+            t0 = clock.now()
+
+            def on_reply(reply, p=p, t0=t0) -> None:  # network thread: timestamp first, then append
+                t2 = clock.now()
+                ok = reply.ok
+                if ok is not None:
+                    out.append((p, t0, ok.payload.to_bytes(), t2))
+
+            try:
+                self.s.get(clock_key(self.fleet, p), z.handlers.Callback(on_reply, indirect=False),
+                           timeout=CLOCK_PING_TIMEOUT_S)
+            except Exception:  # a closing session: the next round tries again
+                return
+
+    def drain_clock_replies(self):
+        return _drain(self._clock_replies)
 
     def publish_state(self, data: bytes) -> None:
         self.pub_state.put(data)
@@ -215,7 +298,7 @@ class ZenohBus:
 
     def close(self) -> None:
         """Undeclare everything (the session itself is closed by its `with` block)."""
-        for x in [*self.subs, self.queryable, self.token, self.pub_state, self.pub_status]:
+        for x in [*self.subs, self.queryable, self.clock_queryable, self.token, self.pub_state, self.pub_status]:
             try:
                 x.undeclare()
             except Exception:  # already closed with the session
@@ -284,6 +367,7 @@ class MemoryBus:
         self._cmds: deque[bytes] = deque(maxlen=CMD_INBOX)
         self._last_cmd: bytes | None = None
         self._replies: list[bytes] = []
+        self._clock_replies: deque = deque(maxlen=64)
         self.closed = False
 
     def publish_state(self, data: bytes) -> None:
@@ -307,6 +391,15 @@ class MemoryBus:
 
     def drain_last_commands(self) -> tuple[list[bytes], bool]:
         return list(self._replies), True
+
+    def ping_clocks(self) -> None:
+        now = self.hub.clock.now()  # one clock for the whole hub: offset 0, rtt 0
+        for p in self.parents:
+            if p in self.hub.buses:
+                self._clock_replies.append((p, now, _clock_reply(p, now), now))
+
+    def drain_clock_replies(self):
+        return _drain(self._clock_replies)
 
     def close(self) -> None:
         if not self.closed:

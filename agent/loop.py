@@ -15,6 +15,8 @@ from collections.abc import Callable
 from pymavlink.dialects.v20 import common as mav
 
 from agent import wire
+from agent.bus import decode_clock_reply
+from agent.clock import OffsetEstimator
 from agent.control import thrust
 from agent.control.trajectory import min_jerk
 from agent.controller import VehicleController
@@ -30,6 +32,9 @@ HOLD_ACCEL_MAX = 2.0  # m/s^2
 LATE_JOIN_QUERIES_AT_S = (0.0, 1.0, 2.5)  # after start, while nothing has been commanded
 JITTER_WINDOW = 1000
 GOTO_DEFAULT_S = 5.0
+CLOCK_PING_PERIOD_S = 1.0  # ping each parent's clock this often (run clock) ...
+CLOCK_PING_FAST_S = 0.2  # ... after the first CLOCK_PING_FAST_N pings at this spacing
+CLOCK_PING_FAST_N = 5
 
 
 class LoopStats:
@@ -121,6 +126,11 @@ class Agent:
         self._goto: tuple[float, float, tuple, tuple] | None = None  # (t0, t1, p0, p1)
         self._hold_p: tuple | None = None
         self.published = 0
+        self._takeoff_z: float | None = None  # world z when take-off was asked ("global" position source)
+        # Parents' clock offsets (NTP-style pings of their clock queryables; agent.clock.OffsetEstimator).
+        self.clock_est = {e.parent: OffsetEstimator() for e in scenario.parents(vid)}
+        self._next_ping_t = -math.inf
+        self._pings = 0
 
     # ------------------------------------------------------------------------------------ helpers
 
@@ -157,6 +167,7 @@ class Agent:
             cmd = wire.decode_command(data, self.rejected)
             if cmd is not None:
                 self.handle_command(cmd, now)
+        self._clock_sync(now)
         self._late_join(now)
         if link is None:
             self._step_virtual(now)
@@ -200,6 +211,9 @@ class Agent:
         if cmd.cmd == "start":
             if ph in (Phase.FORMATION, Phase.LANDING):
                 return f"ignored: {ph}"
+            clock_problem = self.clock_problem(now)
+            if clock_problem:
+                return f"ignored: {clock_problem}"
             self.start_t = cmd.start_t
             self._goto = None
             if ph in GROUND:
@@ -241,6 +255,48 @@ class Agent:
             self.failsafe = failsafe
         self._hold_p = self._virtual_pva(now)[0] if self.link is None else None
         self._enter(Phase.READY, now)
+
+    # ------------------------------------------------------------------------------------ clocks
+
+    def _clock_sync(self, now: float) -> None:
+        bus = self.bus
+        for vid, t0, data, t2 in bus.drain_clock_replies():
+            est = self.clock_est.get(vid)
+            t1 = decode_clock_reply(data, vid)
+            if est is not None and t1 is not None:
+                est.add(t0, t1, t2)
+        if self.clock_est and now >= self._next_ping_t:
+            self._pings += 1
+            fast = self._pings <= CLOCK_PING_FAST_N
+            self._next_ping_t = now + (CLOCK_PING_FAST_S if fast else CLOCK_PING_PERIOD_S) * self.clock.speed
+            bus.ping_clocks()
+
+    def clock_offsets(self, now: float) -> dict[int, float | None]:
+        """Parent id -> its clock minus ours, s (None: not measured yet / no recent answer)."""
+        return {p: est.offset(now) for p, est in self.clock_est.items()}
+
+    def clock_problem(self, now: float) -> str | None:
+        """Why a start must be refused for the clocks, or None. A parent whose offset is unknown (no answer to
+        the pings: an old agent, an access-control policy without the clock key) does not block: its state
+        timestamps are then trusted as they are, exactly as before clock checks existed."""
+        bound_ms = self.sc.comms.max_clock_offset_ms
+        bad = [(p, 1e3 * off) for p, off in self.clock_offsets(now).items()
+               if off is not None and abs(1e3 * off) > bound_ms]
+        if not bad:
+            return None
+        worst = max(bad, key=lambda x: abs(x[1]))
+        return (f"clock offset to vehicle {worst[0]} is {worst[1]:+.1f} ms, beyond "
+                f"comms.max_clock_offset_ms = {bound_ms:g} ms (sync the clocks: docs/DEPLOY.md)")
+
+    def _clock_status(self, now: float) -> dict:
+        offs, rtts = {}, {}
+        for p, est in self.clock_est.items():
+            o, r = est.offset(now), est.rtt(now)
+            offs[str(p)] = None if o is None else round(1e3 * o, 3)
+            rtts[str(p)] = None if r is None else round(1e3 * r, 3)
+        known = [abs(v) for v in offs.values() if v is not None]
+        return {"offset_ms": offs, "rtt_ms": rtts, "max_abs_offset_ms": max(known) if known else None,
+                "bound_ms": self.sc.comms.max_clock_offset_ms}
 
     def _late_join(self, now: float) -> None:
         """Adopt the newest last command the fleet reports, if nothing was commanded to us yet."""
@@ -299,6 +355,7 @@ class Agent:
             return
         if not self._takeoff_sent:
             self._takeoff_sent = True
+            self._takeoff_z = link.p_world[2] if link.p_world is not None else None
             link.takeoff(self.sc.takeoff_altitude, now)
             return
         res = link.result(mav.MAV_CMD_NAV_TAKEOFF)
@@ -306,7 +363,10 @@ class Agent:
             self.failsafe = f"takeoff_refused:{res}"
             self._takeoff_sent = False  # try again (PX4 may have disarmed meanwhile)
             return
-        high = link.p_world is not None and link.p_world[2] - self.vehicle.origin[2] >= 0.8 * self.sc.takeoff_altitude
+        ground_z = self.vehicle.origin[2]
+        if link.plane is not None and self._takeoff_z is not None:  # GPS: no local origin to go by
+            ground_z = self._takeoff_z
+        high = link.p_world is not None and link.p_world[2] - ground_z >= 0.8 * self.sc.takeoff_altitude
         airborne = link.landed_state == 2 or (link.landed_state == 0 and high)
         if res == mav.MAV_RESULT_ACCEPTED and link.mode == AUTO_LOITER and airborne:
             self.failsafe = None
@@ -453,6 +513,7 @@ class Agent:
                       "parents": self.nb.counts(now)},
             "saturated_ticks": self.saturated_ticks,
             "refused_setpoints": link.refused if link else 0,
+            "clock": self._clock_status(now),
         }
 
     # ------------------------------------------------------------------------------------ running

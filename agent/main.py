@@ -59,7 +59,7 @@ def main(argv: list[str] | None = None) -> int:
 
     from agent.bus import ZenohBus, zenoh_config
     from agent.loop import Agent
-    from agent.mavlink_link import MavlinkLink
+    from agent.mavlink_link import MavlinkLink, link_frame_options
     from agent.mavlink_transport import default_url, open_transport
 
     try:
@@ -76,8 +76,8 @@ def main(argv: list[str] | None = None) -> int:
             return _fail(str(exc))
         except OSError as exc:
             return _fail(f"cannot open MAVLink {url}: {exc.strerror or exc}", 1)
-        link = MavlinkLink(transport, clock, sysid=vehicle.id, origin=vehicle.origin,
-                           telemetry_hz=sc.control.rate_hz)
+        link = MavlinkLink(transport, clock, sysid=vehicle.id, telemetry_hz=sc.control.rate_hz,
+                           **link_frame_options(sc, vehicle.id))
 
     stop = threading.Event()
 

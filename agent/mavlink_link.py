@@ -4,6 +4,9 @@ Frames: the agent's world is ENU (x east, y north, z up), bodies FLU; MAVLink is
   NED = (north, east, down) = (y, x, -z) of ENU; p_world = origin + enu(local_ned), where `origin` is the
   world position of the autopilot's local NED origin (scenario `vehicles.origin`). Attitudes:
   q_ned_frd = q_ned<-enu * q_enu_flu * q_flu<-frd (so yaw_ned = 90 deg - yaw_enu, pitch changes sign).
+  Position source (scenario `position_source`): "local" (default) takes LOCAL_POSITION_NED + origin;
+  "global" takes GLOBAL_POSITION_INT into the tangent plane at the fleet's `frames.geodetic_origin`
+  (agent.frames), ignoring the EKF's local origin altogether (outdoor GPS flight).
 
 Protocol, as an onboard computer talks to PX4 (see /work/shared/notes/PX4-MAVLINK.md):
 - HEARTBEAT as MAV_TYPE_ONBOARD_CONTROLLER every second; the autopilot is the first sender of a
@@ -23,6 +26,8 @@ from __future__ import annotations
 import math
 
 from pymavlink.dialects.v20 import common as mav
+
+from agent.frames import TangentPlane, global_position_int_to_world
 
 Vec3 = tuple[float, float, float]
 Quat = tuple[float, float, float, float]
@@ -106,10 +111,17 @@ class MavlinkLink:
 
     def __init__(self, transport, clock, *, sysid: int, origin: Vec3 = (0.0, 0.0, 0.0),
                  compid: int = mav.MAV_COMP_ID_ONBOARD_COMPUTER, telemetry_hz: float = 50.0,
-                 heartbeat_timeout_s: float = 1.5):
+                 heartbeat_timeout_s: float = 1.5, position_source: str = "local",
+                 geodetic_origin: Vec3 | None = None):
         self.transport = transport
         self.clock = clock
         self.origin = origin
+        if position_source not in ("local", "global"):
+            raise ValueError(f"position_source must be local or global, got {position_source!r}")
+        if position_source == "global" and geodetic_origin is None:
+            raise ValueError("position_source global needs a geodetic origin")
+        self.position_source = position_source
+        self.plane = TangentPlane(geodetic_origin) if position_source == "global" else None
         self.mav = mav.MAVLink(_Writer(transport), srcSystem=sysid, srcComponent=compid)
         self.mav.robust_parsing = True
         self.telemetry_hz = max(50.0, telemetry_hz)
@@ -194,8 +206,13 @@ class MavlinkLink:
             return
         if self.autopilot_seen and m.get_srcSystem() != self.target_system:
             return
-        if mid == mav.MAVLINK_MSG_ID_LOCAL_POSITION_NED:
-            if _finite(m.x, m.y, m.z, m.vx, m.vy, m.vz):
+        if mid == mav.MAVLINK_MSG_ID_GLOBAL_POSITION_INT:
+            if self.plane is not None and (m.lat or m.lon):  # 0, 0: no fix yet
+                self.p_world, self.v_world = global_position_int_to_world(self.plane, m.lat, m.lon, m.alt,
+                                                                          m.vx, m.vy, m.vz)
+                self.t_pos = now
+        elif mid == mav.MAVLINK_MSG_ID_LOCAL_POSITION_NED:
+            if self.plane is None and _finite(m.x, m.y, m.z, m.vx, m.vy, m.vz):
                 o = self.origin
                 self.p_world = (o[0] + m.y, o[1] + m.x, o[2] - m.z)
                 self.v_world = (m.vy, m.vx, -m.vz)
@@ -281,8 +298,11 @@ class MavlinkLink:
         # Two SET_MESSAGE_INTERVALs would share one command id in `_pending`: send the first one plain.
         self._send_command(mav.MAV_CMD_SET_MESSAGE_INTERVAL, (mav.MAVLINK_MSG_ID_ATTITUDE_QUATERNION,
                                                               interval_us, 0, 0, 0, 0, 0))
-        self.command(mav.MAV_CMD_SET_MESSAGE_INTERVAL,
-                     (mav.MAVLINK_MSG_ID_LOCAL_POSITION_NED, interval_us, 0, 0, 0, 0, 0), now)
+        pos_msg = mav.MAVLINK_MSG_ID_LOCAL_POSITION_NED
+        if self.plane is not None:
+            self._send_command(mav.MAV_CMD_SET_MESSAGE_INTERVAL, (pos_msg, interval_us, 0, 0, 0, 0, 0))
+            pos_msg = mav.MAVLINK_MSG_ID_GLOBAL_POSITION_INT
+        self.command(mav.MAV_CMD_SET_MESSAGE_INTERVAL, (pos_msg, interval_us, 0, 0, 0, 0, 0), now)
 
     def arm(self, now: float | None = None) -> None:
         self.command(mav.MAV_CMD_COMPONENT_ARM_DISARM, (1.0,), now)
@@ -341,3 +361,10 @@ class MavlinkLink:
         close = getattr(self.transport, "close", None)
         if close is not None:
             close()
+
+
+def link_frame_options(scenario, vid: int) -> dict:
+    """The MavlinkLink keyword arguments that place vehicle `vid` in the scenario's world frame."""
+    v = scenario.vehicle(vid)
+    return {"origin": v.origin, "position_source": scenario.position_source(vid),
+            "geodetic_origin": scenario.frames.geodetic_origin}

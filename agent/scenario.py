@@ -20,6 +20,7 @@ SETPOINT_KINDS = ("attitude", "accel")
 LOST_ACTIONS = ("hold", "land")
 ANTI_WINDUP_MODES = ("none", "conditional", "clamp", "both")
 CENTRE_TYPES = ("static", "waypoints", "shuttle")
+POSITION_SOURCES = ("local", "global")
 
 
 class ScenarioError(ValueError):
@@ -69,6 +70,7 @@ class Comms:
     stale_after: float | None = None  # s; None = 3 control periods
     lost_after: float = 0.5  # s of extrapolation before a parent counts as lost
     lost_action: str = "hold"  # "hold" (PX4 AUTO.LOITER) | "land"
+    max_clock_offset_ms: float = 20.0  # `start` is refused while a parent's clock is further off than this
 
 
 @dataclass(frozen=True)
@@ -113,6 +115,14 @@ class Disturbance:
 
 
 @dataclass(frozen=True)
+class Frames:
+    """How autopilot positions map into the shared world frame (ENU, z up)."""
+
+    geodetic_origin: tuple[float, float, float] | None = None  # (lat deg, lon deg, alt m AMSL) of world 0
+    position_source: str = "local"  # "local": LOCAL_POSITION_NED + origin | "global": GLOBAL_POSITION_INT
+
+
+@dataclass(frozen=True)
 class Vehicle:
     id: int
     role: str  # "virtual" | "leader" | "follower"
@@ -123,6 +133,7 @@ class Vehicle:
     orbit_phase_deg: float | None = None  # orbit angle at t = 0; None = evenly spaced by id
     hover_thrust: float | None = None  # per-vehicle MPC_THR_HOVER; None = control.hover_thrust
     mavlink: str | None = None  # agent's MAVLink URL; None = udpin:0.0.0.0:(14540 + id - 1)
+    position_source: str | None = None  # "local" | "global"; None = frames.position_source
     disturbance: Disturbance = Disturbance()
     model: dict[str, float] = field(default_factory=dict)  # simulator model overrides (see sim/)
 
@@ -143,6 +154,9 @@ class Network:
     connect: tuple[str, ...] = ()
     multicast: bool = True
     multicast_interface: str = "lo"
+    lease_ms: int | None = None  # transport/link/tx/lease: silence after which a session is dropped
+    keep_alive: int = 4  # transport/link/tx/keep_alive: keep-alive messages per lease
+    connect_retry_ms: int | None = None  # connect/retry period_init_ms: redial a lost router / peer this soon
 
 
 @dataclass(frozen=True)
@@ -160,6 +174,7 @@ class Scenario:
     vehicles: tuple[Vehicle, ...]
     edges: tuple[Edge, ...]
     sim: dict[str, Any] = field(default_factory=dict)  # simulator settings, read by sim/ only
+    frames: Frames = Frames()
     description: str = ""
     path: str = ""  # the file it was loaded from
 
@@ -183,6 +198,10 @@ class Scenario:
     @property
     def stale_after_s(self) -> float:
         return self.comms.stale_after if self.comms.stale_after is not None else 3.0 / self.control.rate_hz
+
+    def position_source(self, vid: int) -> str:
+        v = self.vehicle(vid)
+        return v.position_source or self.frames.position_source
 
     def hover_thrust(self, vid: int) -> float:
         v = self.vehicle(vid)
@@ -398,6 +417,7 @@ def build_scenario(raw: dict, source: str) -> Scenario:
     comms = _comms(top.table("comms"))
     formation = _formation(top.table("formation"))
     network = _network(top.table("network"))
+    frames = _frames(top.table("frames"))
     sim_table = top.raw("sim", {})
     if not isinstance(sim_table, dict):
         raise top.fail("sim", "expected a table")
@@ -450,11 +470,16 @@ def build_scenario(raw: dict, source: str) -> Scenario:
     for v in vehicles:
         if v.role == "follower" and not any(e.child == v.id for e in edges):
             raise ScenarioError(f"{source}: vehicles: follower {v.id} has no parent (no edge to {v.id})")
+    for i, v in enumerate(vehicles):
+        if (v.position_source or frames.position_source) == "global" and frames.geodetic_origin is None:
+            where = f"vehicles[{i}].position_source" if v.position_source else "frames.position_source"
+            raise ScenarioError(f"{source}: {where}: \"global\" needs frames.geodetic_origin = [lat, lon, alt]")
     top.done()
     return Scenario(
         name=name, fleet=fleet, duration=duration, takeoff_altitude=takeoff_altitude, control=control,
         leader=leader, limits=limits, comms=comms, formation=formation, network=network,
         vehicles=vehicles, edges=tuple(edges), sim=dict(sim_table), description=description, path=source,
+        frames=frames,
     )
 
 
@@ -509,7 +534,8 @@ def _comms(r: _Reader | None) -> Comms:
     d = Comms()
     out = Comms(stale_after=r.number("stale_after", d.stale_after, positive=True),
                 lost_after=r.number("lost_after", d.lost_after, positive=True),
-                lost_action=r.string("lost_action", d.lost_action, choices=LOST_ACTIONS))
+                lost_action=r.string("lost_action", d.lost_action, choices=LOST_ACTIONS),
+                max_clock_offset_ms=r.number("max_clock_offset_ms", d.max_clock_offset_ms, positive=True))
     if out.stale_after is not None and out.stale_after > out.lost_after:
         raise r.fail("stale_after", f"must not exceed lost_after ({out.lost_after:g} s)")
     r.done()
@@ -571,9 +597,32 @@ def _network(r: _Reader | None) -> Network:
     out = Network(mode=r.string("mode", d.mode, choices=("peer", "client")),
                   listen=r.strings("listen", d.listen), connect=r.strings("connect", d.connect),
                   multicast=r.boolean("multicast", d.multicast),
-                  multicast_interface=r.string("multicast_interface", d.multicast_interface))
+                  multicast_interface=r.string("multicast_interface", d.multicast_interface),
+                  lease_ms=_int_ms(r, "lease_ms", d.lease_ms, 100, 600_000),
+                  keep_alive=int(_int_ms(r, "keep_alive", d.keep_alive, 1, 100)),
+                  connect_retry_ms=_int_ms(r, "connect_retry_ms", d.connect_retry_ms, 10, 600_000))
     if out.mode == "client" and not out.connect:
         raise r.fail("connect", "client mode needs at least one router endpoint")
+    r.done()
+    return out
+
+
+def _int_ms(r: _Reader, name: str, default, lo: int, hi: int):
+    v = r.integer(name, default=default)
+    if v is not None and not lo <= v <= hi:
+        raise r.fail(name, f"must be {lo}..{hi}, got {v}")
+    return v
+
+
+def _frames(r: _Reader | None) -> Frames:
+    if r is None:
+        return Frames()
+    d = Frames()
+    geo = r.vec("geodetic_origin", None)
+    if geo is not None and not (-90.0 <= geo[0] <= 90.0 and -180.0 <= geo[1] <= 180.0 and -1e4 < geo[2] < 1e5):
+        raise r.fail("geodetic_origin", f"expected [lat -90..90 deg, lon -180..180 deg, alt m AMSL], got {list(geo)}")
+    out = Frames(geodetic_origin=geo, position_source=r.string("position_source", d.position_source,
+                                                               choices=POSITION_SOURCES))
     r.done()
     return out
 
@@ -615,6 +664,7 @@ def _vehicle(r: _Reader) -> Vehicle:
         orbit_phase_deg=r.number("orbit_phase_deg", None),
         hover_thrust=r.number("hover_thrust", None, lo=0.05, hi=0.95),
         mavlink=mav, disturbance=disturbance, model=dict(model),
+        position_source=r.string("position_source", None, choices=POSITION_SOURCES),
     )
     if role == "virtual" and (dist is not None or model):
         raise r.fail("disturbance" if dist is not None else "model", "a virtual leader has no vehicle")

@@ -34,8 +34,14 @@ Status, key `formation/<fleet>/vehicle/<id>/status`, ~2 Hz and at once after eac
      "loop": {"rate_hz", "jitter_ms_p99", "deadline_misses", "ticks"},
      "comms": {"rejected": {reason: n}, "state_age_ms": {"p50", "p99", "max"},
                "parents": {"ok": n, "stale": n, "lost": n}},
-     "saturated_ticks": int, "refused_setpoints": int}
+     "saturated_ticks": int, "refused_setpoints": int,
+     "clock": {"offset_ms": {parent id (str): ms | None}, "rtt_ms": {parent id (str): ms | None},
+               "max_abs_offset_ms": ms | None, "bound_ms": ms}}
   Jitter and ages are run-clock milliseconds (equal to wall ms at speed 1).
+  `clock.offset_ms` is each parent's run clock minus this agent's (NTP-style ping of the parent's
+  `.../vehicle/<id>/clock` queryable, minimum-rtt of the last 8; None = not measured in the last 10 s);
+  a `start` is acked "ignored: clock offset to vehicle J is ... ms, beyond comms.max_clock_offset_ms ..."
+  while any measured |offset| exceeds `bound_ms` (comms.max_clock_offset_ms, default 20).
 """
 
 from __future__ import annotations

@@ -18,7 +18,7 @@ from agent import wire
 from agent.bus import MemoryHub, vid_from_key
 from agent.clock import ManualClock
 from agent.loop import Agent
-from agent.mavlink_link import MavlinkLink
+from agent.mavlink_link import MavlinkLink, link_frame_options
 from agent.scenario import Scenario
 from launcher.sequence import Sequencer, Timeline
 from sim.autopilot import SimAutopilot
@@ -47,7 +47,7 @@ class InProcFleet:
             if v.role != "virtual":
                 sim_end, agent_end = MemoryTransport.pair()
                 self.sims.append(SimAutopilot(load_sim_config(scenario_file, v.id), sim_end, self.clock))
-                link = MavlinkLink(agent_end, self.clock, sysid=v.id, origin=v.origin)
+                link = MavlinkLink(agent_end, self.clock, sysid=v.id, **link_frame_options(sc, v.id))
             bus = self.hub.bus(v.id, [e.parent for e in sc.parents(v.id)])
             self.agents.append(Agent(sc, v.id, bus, self.clock, link, late_join=False))
         self.period_s = 1.0 / sc.control.rate_hz

@@ -24,6 +24,10 @@ class RunAborted(RuntimeError):
     """A run that cannot go on (a process died, a phase never came); the message is one line."""
 
 
+class StartRefused(RunAborted):
+    """Every agent acked `start` but some refused it ("ignored: why"): the run cannot go on."""
+
+
 class FleetIO(Protocol):
     """What the sequencer needs from a fleet, whatever runs it."""
 
@@ -111,7 +115,15 @@ class Sequencer:
             try:
                 self.wait_until(f"acks of {cmd}", lambda s: all(s.get(i, {}).get("ack") == c.cid for i in targets),
                                 ACK_TIMEOUT_S, interruptible=False)
+                if cmd == "start":  # a refused start (e.g. clocks out of sync) must stop the run, loudly
+                    statuses, _ = self.fleet.snapshot()
+                    refused = [(i, str(statuses[i].get("ack_result", ""))) for i in targets
+                               if str(statuses[i].get("ack_result", "ok")) != "ok"]
+                    if refused:
+                        raise StartRefused("start refused by " + "; ".join(f"vehicle {i}: {r}" for i, r in refused))
                 return c
+            except StartRefused:
+                raise
             except RunAborted:
                 self._check()
                 self.fleet.resend(c)

@@ -142,6 +142,9 @@ def build_parser() -> argparse.ArgumentParser:
     pl.add_argument("--out", default=None, help="output folder (default DIR/plots, or DIR/plots/vs-<DIR_B> "
                     "when overlaying)")
     pl.set_defaults(func=cmd_plot)
+    from launcher.router import add_parser as add_router_parser
+
+    add_router_parser(sub)
     from launcher.keys import add_parser as add_keys_parser  # cryptography itself is imported only when used
 
     add_keys_parser(sub)

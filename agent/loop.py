@@ -24,6 +24,7 @@ from agent.formation import FormationPlan
 from agent.mavlink_link import AUTO_LOITER, OFFBOARD, MavlinkLink
 from agent.neighbours import NeighbourTable
 from agent.phases import AIRBORNE, GROUND, OFFBOARD_RETRY_S, PRESTREAM_S, TAKEOFF_TIMEOUT_S, Phase
+from agent.probe import LatencyProbe
 from agent.scenario import Scenario
 
 STATUS_PERIOD_S = 0.5
@@ -126,6 +127,7 @@ class Agent:
         self._goto: tuple[float, float, tuple, tuple] | None = None  # (t0, t1, p0, p1)
         self._hold_p: tuple | None = None
         self.published = 0
+        self.probe = LatencyProbe.from_env()  # bench/scale.py's latency probe; None unless FORMATION_PROBE
         self._takeoff_z: float | None = None  # world z when take-off was asked ("global" position source)
         # Parents' clock offsets (NTP-style pings of their clock queryables; agent.clock.OffsetEstimator).
         self.clock_est = {e.parent: OffsetEstimator() for e in scenario.parents(vid)}
@@ -160,7 +162,8 @@ class Agent:
             link.poll(now)
         nb = self.nb
         for vid, recv_t, data in self.bus.drain_states():
-            nb.on_sample(vid, recv_t, data)
+            if nb.on_sample(vid, recv_t, data) and self.probe is not None:
+                self.probe.on_age(recv_t - nb.parents[vid].state.t)
         for vid, alive in self.bus.drain_liveliness():
             nb.on_liveliness(vid, alive)
         for data in self.bus.drain_commands():
@@ -327,11 +330,14 @@ class Agent:
         ph = self.phase
         if link.failsafe is not None:
             # Autopilot silent: stop commanding (nothing would arrive; PX4 runs its own failsafe).
+            if self.failsafe != link.failsafe:
+                self._status_now = True  # report it at once, not at the next 2 Hz status
             self.failsafe = link.failsafe
             self._publish_vehicle_state(now)
             return
         if self.failsafe == "autopilot_lost":
             self.failsafe = None
+            self._status_now = True
         if ph == Phase.TAKEOFF:
             self._step_takeoff(now)
         elif ph == Phase.READY:
@@ -445,6 +451,8 @@ class Agent:
             ok = link.send_attitude(cmd.q, cmd.thrust, now)
         if not ok:
             self._hold(now, failsafe="bad_setpoint")
+        elif self.probe is not None:
+            self.probe.on_setpoint(self.clock.now(), nb.parents)
 
     def hold_accel(self) -> tuple[float, float, float]:
         """Velocity damping: what the agent streams while waiting (pre-stream, degraded)."""
@@ -501,7 +509,7 @@ class Agent:
     def status(self, now: float) -> dict:
         link = self.link
         t_form = self.formation_time(now)
-        return {
+        st = {
             "id": self.vid, "t": now, "role": self.role, "phase": str(self.phase),
             "armed": bool(link.armed) if link else False, "mode": link.mode_name if link else "virtual",
             "failsafe": self.failsafe, "ready": self.ready(now), "degraded": self.degraded,
@@ -515,6 +523,9 @@ class Agent:
             "refused_setpoints": link.refused if link else 0,
             "clock": self._clock_status(now),
         }
+        if self.probe is not None:
+            st["probe"] = self.probe.as_dict()
+        return st
 
     # ------------------------------------------------------------------------------------ running
 

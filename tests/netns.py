@@ -1,0 +1,606 @@
+"""Test harness for fault and network tests: a fleet of real processes that a test can kill and restart one by
+one, a MAVLink tap between each agent and its simulator, and Linux network namespaces for multi-host emulation.
+
+- `MavTap`: a UDP relay between an agent (`udpin`) and its `formation-sim`. It forwards every datagram both ways
+  and decodes them: every setpoint the agent sends is checked (finite, thrust in [0, 1], unit quaternion, tilt,
+  acceleration limits), and the sim's HEARTBEAT modes and STATUSTEXT lines are kept with their wall times. It
+  sees what the wire carries, so it also sees the sim failing safe after its agent died.
+- `NetLab`: namespaces `<prefix>-sw` (a bridge), `<prefix>-g` (the ground: recorder, operator) and
+  `<prefix>-v<id>` (one vehicle: agent + sim), each joined to the bridge by a veth pair, on 10.77.0.0/24 that
+  exists only inside them; `tc netem` impairments and partitions per vehicle. Nothing is created in the
+  root namespace (the veth pairs are created inside the namespaces). `close()` kills what runs inside and
+  deletes everything; it is idempotent and runs from the tests' finalizers.
+- `ProcFleet`: starts sims, agents and the recorder (optionally inside a NetLab), and offers the
+  launcher's `FleetIO` (launcher.sequence) so that a test sequences the flight with the launcher's own
+  `Sequencer` while it kills, restarts and impairs things in between. On loopback the operator is an in-process
+  `launcher.operator.Operator`; inside a NetLab it is `python -m tests.netns ground` running in the ground
+  namespace, speaking JSON lines on stdin/stdout.
+
+Every process of a fleet carries the fleet's unique work directory on its command line, so
+`tests.procutil.kill_all(fleet.marker)` finds whatever is left.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import select
+import signal
+import socket
+import subprocess
+import sys
+import threading
+import time
+import uuid
+from pathlib import Path
+
+from pymavlink.dialects.v20 import common as mav
+
+from tests.procutil import kill_all, pids_with
+
+ROOT = Path(__file__).resolve().parents[1]
+SUBNET = "10.77.0"  # /24, only inside the namespaces of a NetLab
+
+
+def free_udp_port() -> int:
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+# ------------------------------------------------------------------------------------------------- MAVLink tap
+
+
+class MavTap:
+    """UDP relay agent <-> sim that checks every setpoint and remembers the sim's modes and messages.
+
+    The sim is started with `--remote 127.0.0.1:<tap.sim_facing_port>`; the tap forwards its datagrams to the
+    agent's udpin port and the agent's replies to the sim's bind port.
+    """
+
+    def __init__(self, agent_port: int, sim_port: int, tilt_max_deg: float = 35.0, accel_max: float = 50.0):
+        self.agent_addr = ("127.0.0.1", agent_port)
+        self.sim_addr = ("127.0.0.1", sim_port)
+        self.tilt_max_deg, self.accel_max = tilt_max_deg, accel_max
+        self.sim_side = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        self.sim_side.bind(("127.0.0.1", 0))
+        self.agent_side = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        self.agent_side.bind(("127.0.0.1", 0))
+        self.sim_facing_port = self.sim_side.getsockname()[1]
+        self._from_agent = mav.MAVLink(None)
+        self._from_agent.robust_parsing = True
+        self._from_sim = mav.MAVLink(None)
+        self._from_sim.robust_parsing = True
+        self.lock = threading.Lock()
+        self.setpoints = 0
+        self.bad_setpoints: list[str] = []  # what was wrong with each non-finite / out-of-limit setpoint
+        self.last_setpoint_wall: float | None = None
+        self.max_tilt_deg = 0.0
+        self.statustexts: list[tuple[float, str]] = []
+        self.modes: list[tuple[float, int]] = []  # (wall, custom_mode) at each change
+        self.last_heartbeat_wall: float | None = None
+        self.extra_to_sim: list[bytes] = []
+        self._stop = threading.Event()
+        self._th = threading.Thread(target=self._run, daemon=True, name=f"mavtap-{agent_port}")
+        self._th.start()
+
+    def _check(self, m) -> None:
+        t = m.get_type()
+        if t == "SET_ATTITUDE_TARGET":
+            q, thrust = list(m.q), m.thrust
+            vals = q + [thrust]
+            why = None
+            if not all(math.isfinite(x) for x in vals):
+                why = f"non-finite attitude setpoint {vals}"
+            elif not 0.0 <= thrust <= 1.0:
+                why = f"thrust {thrust} outside [0, 1]"
+            elif abs(math.sqrt(sum(x * x for x in q)) - 1.0) > 1e-3:
+                why = f"quaternion norm {math.sqrt(sum(x * x for x in q))}"
+            else:
+                w, x, y, z = q  # tilt of body z from vertical: cos = 1 - 2 (x^2 + y^2)
+                c = max(-1.0, min(1.0, 1.0 - 2.0 * (x * x + y * y)))
+                tilt = math.degrees(math.acos(c))
+                self.max_tilt_deg = max(self.max_tilt_deg, tilt)
+                if tilt > self.tilt_max_deg + 0.5:
+                    why = f"tilt {tilt:.1f} deg > {self.tilt_max_deg}"
+        elif t == "SET_POSITION_TARGET_LOCAL_NED":
+            vals = [m.afx, m.afy, m.afz]
+            why = None
+            if not all(math.isfinite(x) for x in vals):
+                why = f"non-finite acceleration setpoint {vals}"
+            elif max(abs(x) for x in vals) > self.accel_max:
+                why = f"acceleration {vals} beyond {self.accel_max}"
+        else:
+            return
+        with self.lock:
+            self.setpoints += 1
+            self.last_setpoint_wall = time.time()
+            if why:
+                self.bad_setpoints.append(why)
+
+    def _watch_sim(self, m) -> None:
+        t = m.get_type()
+        now = time.time()
+        with self.lock:
+            if t == "HEARTBEAT":
+                self.last_heartbeat_wall = now
+                if not self.modes or self.modes[-1][1] != m.custom_mode:
+                    self.modes.append((now, m.custom_mode))
+            elif t == "STATUSTEXT":
+                text = m.text if isinstance(m.text, str) else m.text.decode(errors="replace")
+                self.statustexts.append((now, text.rstrip("\0")))
+
+    def _run(self) -> None:
+        socks = [self.sim_side, self.agent_side]
+        while not self._stop.is_set():
+            r, _, _ = select.select(socks, [], [], 0.1)
+            for s in r:
+                try:
+                    data, _ = s.recvfrom(65535)
+                except OSError:  # ICMP port unreachable of an earlier send (agent killed): skip
+                    continue
+                src_agent = s is self.agent_side
+                try:
+                    msgs = (self._from_agent if src_agent else self._from_sim).parse_buffer(data) or []
+                except mav.MAVError:
+                    msgs = []
+                for m in msgs:
+                    if m.get_type() != "BAD_DATA":
+                        (self._check if src_agent else self._watch_sim)(m)
+                try:
+                    if src_agent:
+                        self.sim_side.sendto(data, self.sim_addr)
+                    else:
+                        self.agent_side.sendto(data, self.agent_addr)
+                except OSError:
+                    pass
+
+    def failsafe_texts(self, after_wall: float = 0.0) -> list[tuple[float, str]]:
+        with self.lock:
+            return [(t, s) for t, s in self.statustexts if t >= after_wall and "Failsafe" in s]
+
+    def close(self) -> None:
+        self._stop.set()
+        self._th.join(timeout=2.0)
+        self.sim_side.close()
+        self.agent_side.close()
+
+
+# ------------------------------------------------------------------------------------------- network namespaces
+
+
+def _run(*argv: str, check: bool = True) -> subprocess.CompletedProcess:
+    r = subprocess.run(list(argv), capture_output=True, text=True, timeout=20)
+    if check and r.returncode != 0:
+        raise RuntimeError(f"{' '.join(argv)}: {r.stderr.strip() or r.returncode}")
+    return r
+
+
+def netns_unavailable() -> str | None:
+    """None when this process may create network namespaces, else why not (for pytest.skip)."""
+    if os.geteuid() != 0:
+        return "network namespaces need root (ip netns add)"
+    for tool in ("ip", "tc"):
+        if subprocess.run(["which", tool], capture_output=True).returncode != 0:
+            return f"{tool} (iproute2) is not installed"
+    probe = f"zfprobe{uuid.uuid4().hex[:6]}"
+    r = _run("ip", "netns", "add", probe, check=False)
+    if r.returncode != 0:
+        return f"ip netns add is not permitted here: {r.stderr.strip()}"
+    _run("ip", "netns", "del", probe, check=False)
+    return None
+
+
+class NetLab:
+    """A bridge namespace, a ground namespace and one namespace per vehicle, 10.77.0.0/24 inside only."""
+
+    GROUND = "g"
+
+    def __init__(self, vehicle_ids, prefix: str | None = None):
+        self.prefix = prefix or f"zfn{uuid.uuid4().hex[:6]}"
+        self.sw = f"{self.prefix}-sw"
+        self.members = [self.GROUND] + [str(v) for v in vehicle_ids]
+        self.created: list[str] = []
+        self.impair: dict[str, str] = {}
+        try:
+            self._build()
+        except Exception:
+            self.close()
+            raise
+
+    def ns(self, member) -> str:
+        return f"{self.prefix}-{member if member == self.GROUND else 'v' + str(member)}"
+
+    def addr(self, member) -> str:
+        return f"{SUBNET}.{2 if member == self.GROUND else 10 + int(member)}"
+
+    def _build(self) -> None:
+        _run("ip", "netns", "add", self.sw)
+        self.created.append(self.sw)
+        _run("ip", "-n", self.sw, "link", "set", "lo", "up")
+        _run("ip", "-n", self.sw, "link", "add", "br0", "type", "bridge")
+        _run("ip", "-n", self.sw, "link", "set", "br0", "up")
+        for m in self.members:
+            ns = self.ns(m)
+            _run("ip", "netns", "add", ns)
+            self.created.append(ns)
+            _run("ip", "-n", ns, "link", "set", "lo", "up")
+            # Both ends are born inside namespaces: the root namespace never sees them.
+            _run("ip", "-n", ns, "link", "add", "eth0", "type", "veth", "peer", "name", f"p{m}", "netns", self.sw)
+            _run("ip", "-n", ns, "addr", "add", f"{self.addr(m)}/24", "dev", "eth0")
+            _run("ip", "-n", ns, "link", "set", "eth0", "up")
+            _run("ip", "-n", self.sw, "link", "set", f"p{m}", "master", "br0")
+            _run("ip", "-n", self.sw, "link", "set", f"p{m}", "up")
+
+    def exec_prefix(self, member) -> list[str]:
+        return ["ip", "netns", "exec", self.ns(member)]
+
+    def _qdisc(self, ns: str, dev: str, spec: str | None) -> None:
+        if spec:
+            _run("ip", "netns", "exec", ns, "tc", "qdisc", "replace", "dev", dev, "root", "netem", *spec.split())
+        else:
+            _run("ip", "netns", "exec", ns, "tc", "qdisc", "del", "dev", dev, "root", check=False)
+
+    def impair_all(self, spec: str) -> None:
+        """netem on every member's egress (vehicle -> bridge): each packet between two members crosses it once."""
+        for m in self.members:
+            self.impair[m] = spec
+            self._qdisc(self.ns(m), "eth0", spec)
+
+    def partition(self, member) -> None:
+        """Cut one member off both ways (100 % loss at its own egress and at the bridge port towards it)."""
+        self._qdisc(self.ns(member), "eth0", "loss 100%")
+        self._qdisc(self.sw, f"p{member}", "loss 100%")
+
+    def heal(self, member) -> None:
+        self._qdisc(self.ns(member), "eth0", self.impair.get(str(member)))
+        self._qdisc(self.sw, f"p{member}", None)
+
+    def close(self) -> None:
+        """Kill everything that runs inside, delete the namespaces (veth pairs and the bridge go with them)."""
+        for ns in reversed(self.created):
+            r = _run("ip", "netns", "pids", ns, check=False)
+            for pid in r.stdout.split():
+                try:
+                    os.kill(int(pid), signal.SIGKILL)
+                except (ProcessLookupError, ValueError):
+                    pass
+        for ns in reversed(self.created):
+            for _ in range(50):
+                if _run("ip", "netns", "del", ns, check=False).returncode == 0:
+                    break
+                time.sleep(0.1)
+        left = self.leftovers()
+        self.created = []
+        if left:
+            raise RuntimeError(f"namespaces left behind: {left}")
+
+    def leftovers(self) -> list[str]:
+        r = _run("ip", "netns", "list", check=False)
+        return [line.split()[0] for line in r.stdout.splitlines() if line.startswith(self.prefix)]
+
+    def zenoh_file(self, member, path: Path, peers) -> Path:
+        """Peer config for `member`: listen on its own address, connect to the others', no multicast."""
+        me = self.addr(member)
+        cfg = {"mode": "peer", "listen": {"endpoints": [f"tcp/{me}:7447"]},
+               "connect": {"endpoints": [f"tcp/{self.addr(p)}:7447" for p in peers if str(p) != str(member)]},
+               "scouting": {"multicast": {"enabled": False}, "gossip": {"enabled": True}}}
+        path.write_text(json.dumps(cfg, indent=1))
+        return path
+
+
+# ------------------------------------------------------------------------------------------------------ fleet
+
+
+class ProcFleet:
+    """sims + agents + recorder of one scenario as real processes, with MAVLink taps (loopback only)."""
+
+    def __init__(self, scenario_text: str, workdir: Path, speed: float = 2.0, lab: NetLab | None = None,
+                 taps: bool = True, recorder: bool = True):
+        from agent.clock import RunClock
+        from agent.scenario import load_scenario
+        from launcher.supervise import Supervisor
+
+        self.dir = Path(workdir) / f"fleet-{uuid.uuid4().hex[:8]}"
+        self.dir.mkdir(parents=True)
+        self.marker = str(self.dir)
+        self.scen = self.dir / "scenario.toml"
+        self.scen.write_text(scenario_text)
+        self.sc = load_scenario(self.scen)
+        self.speed = speed
+        self.epoch = time.time()
+        self.clock = RunClock(speed, self.epoch)
+        self.lab = lab
+        self.use_taps = taps and lab is None
+        self.sup = Supervisor(self.dir / "logs")
+        self.children: dict[str, object] = {}
+        self.killed: set[str] = set()
+        self.taps: dict[int, MavTap] = {}
+        self.ports: dict[int, tuple[int, int]] = {}  # vid -> (agent udpin port, sim bind port)
+        self.operator = None
+        self.ground = None
+        self.log = self.dir / "log.mcap"
+        self.want_recorder = recorder
+
+    # ---------------------------------------------------------------------------- processes
+    def _env(self) -> dict[str, str]:
+        return {"FORMATION_EPOCH": repr(self.epoch), "FORMATION_SPEED": repr(self.speed), "PYTHONUNBUFFERED": "1",
+                "PYTHONPATH": str(ROOT)}
+
+    def _clock_args(self) -> list[str]:
+        return ["--epoch", repr(self.epoch), "--speed", repr(self.speed)]
+
+    def _prefix(self, member) -> list[str]:
+        return self.lab.exec_prefix(member) if self.lab else []
+
+    def _zenoh_args(self, member) -> list[str]:
+        if self.lab is None:
+            return []
+        peers = self.lab.members
+        return ["--zenoh", str(self.lab.zenoh_file(member, self.dir / f"zenoh-{member}.json5", peers))]
+
+    def spawn(self, name: str, argv: list[str], member=None):
+        child = self.sup.spawn(name, self._prefix(member) + argv, self._env())
+        self.children[name] = child
+        self.killed.discard(name)
+        return child
+
+    def start(self) -> None:
+        py = sys.executable
+        if self.want_recorder:
+            self.spawn("recorder", [py, "-m", "launcher.recorder", "--fleet", self.sc.fleet, "--out", str(self.log),
+                                    "--scenario", str(self.scen)] + self._clock_args()
+                       + self._zenoh_args(NetLab.GROUND if self.lab else None), NetLab.GROUND if self.lab else None)
+        for v in self.sc.vehicles:
+            if v.role != "virtual":
+                self.start_sim(v.id)
+            self.start_agent(v.id)
+        if self.lab is None:
+            from launcher.operator import Operator
+
+            self.operator = Operator(self.sc.fleet, self.clock, self.sc.network)
+        else:
+            self.ground = GroundBridge(self, self._prefix(NetLab.GROUND), self._zenoh_args(NetLab.GROUND))
+        if self.want_recorder:
+            self.wait_log_line("recorder", "recorder: recording", 30.0)
+
+    def start_sim(self, vid: int) -> None:
+        if vid not in self.ports:
+            self.ports[vid] = (free_udp_port(), free_udp_port())
+        pa, ps = self.ports[vid]
+        remote = pa
+        if self.use_taps:
+            if vid in self.taps:
+                self.taps[vid].close()
+            sc = self.sc
+            self.taps[vid] = MavTap(pa, ps, tilt_max_deg=sc.limits.tilt_max_deg)
+            remote = self.taps[vid].sim_facing_port
+        self.spawn(f"sim-{vid}", [sys.executable, "-m", "sim.main", "--scenario", str(self.scen), "--id", str(vid),
+                                  "--bind", f"127.0.0.1:{ps}", "--remote", f"127.0.0.1:{remote}"]
+                   + self._clock_args(), vid)
+
+    def start_agent(self, vid: int) -> None:
+        argv = [sys.executable, "-m", "agent.main", "--scenario", str(self.scen), "--id", str(vid)]
+        argv += self._clock_args() + self._zenoh_args(vid)
+        if self.sc.vehicle(vid).role != "virtual":
+            if vid not in self.ports:
+                self.ports[vid] = (free_udp_port(), free_udp_port())
+            argv += ["--mavlink", f"udpin:127.0.0.1:{self.ports[vid][0]}"]
+        member = vid if (self.lab and str(vid) in self.lab.members) else None
+        if self.lab and member is None:  # a virtual leader without its own namespace runs on the ground
+            member = NetLab.GROUND
+        self.spawn(f"agent-{vid}", argv, member)
+
+    def kill(self, name: str) -> float:
+        """SIGKILL one process (not its group: `ip netns exec` execs, so the pid is the process); wall time."""
+        child = self.children[name]
+        self.killed.add(name)
+        os.kill(child.pid, signal.SIGKILL)
+        t = time.time()
+        child.popen.wait(timeout=5)
+        return t
+
+    def wait_log_line(self, name: str, needle: str, timeout_s: float) -> None:
+        child = self.children[name]
+        end = time.monotonic() + timeout_s
+        while time.monotonic() < end:
+            if needle in child.log_path.read_text(errors="replace"):
+                return
+            if not child.alive():
+                break
+            time.sleep(0.05)
+        raise AssertionError(f"{name} never logged {needle!r}: {child.log_path.read_text(errors='replace')[-500:]}")
+
+    def stop_recorder(self) -> None:
+        rec = self.children.get("recorder")
+        if rec is not None and rec.alive():
+            self.sup.stop([rec], int_s=10.0)
+
+    def close(self) -> None:
+        try:
+            if self.ground is not None:
+                self.ground.close()
+            if self.operator is not None:
+                self.operator.close()
+            agents = [c for n, c in self.children.items() if n.startswith("agent")]
+            self.sup.stop(agents, int_s=2.0)
+            self.sup.stop()
+        finally:
+            for tap in self.taps.values():
+                tap.close()
+            kill_all(self.marker)
+
+    def __enter__(self) -> ProcFleet:
+        try:
+            self.start()
+        except BaseException:
+            self.close()
+            raise
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+    def alive_pids(self) -> list[int]:
+        return pids_with(self.marker)
+
+    # ---------------------------------------------------------------------------- FleetIO (launcher.sequence)
+    def now(self) -> float:
+        return self.clock.now()
+
+    def advance(self, dt_s: float) -> None:
+        time.sleep(dt_s / self.speed)
+
+    def snapshot(self):
+        return (self.ground or self.operator).snapshot()
+
+    def send(self, cmd: str, **fields):
+        return (self.ground or self.operator).send(cmd, **fields)
+
+    def resend(self, command) -> None:
+        (self.ground or self.operator).resend(command)
+
+    def problems(self) -> list[str]:
+        return [f"{n} exited with status {c.popen.returncode}: {c.log_path.read_text(errors='replace')[-300:]}"
+                for n, c in self.children.items() if n not in self.killed and not c.alive()]
+
+    # ---------------------------------------------------------------------------- observations
+    def formation_error(self, states: dict[int, dict] | None = None, ids=None) -> float | None:
+        """Max over edges (among `ids`, default all) of ||(p_i - p_j) - d_ij||, from the latest states; the
+        formation time from the states' t and the start time. None while an edge has no state."""
+        from agent.formation import FormationPlan
+        from launcher.metrics import edge_errors_now
+
+        if states is None:
+            _, states = self.snapshot()
+        if not hasattr(self, "_plan"):
+            self._plan = FormationPlan(self.sc)
+        ids = set(ids) if ids is not None else {v.id for v in self.sc.vehicles}
+        pos, ts = {}, []
+        for vid, m in states.items():
+            if vid in ids and isinstance(m.get("p"), list) and len(m["p"]) == 3:
+                pos[vid] = tuple(m["p"])
+                ts.append(m.get("t", 0.0))
+        statuses, _ = self.snapshot()
+        start = next((s.get("start_t") for s in statuses.values() if s.get("start_t")), None)
+        ft = (max(ts) - start) if (ts and start) else 0.0
+        edges = [e for e in self.sc.edges if e.parent in ids and e.child in ids]
+        errs = edge_errors_now(self.sc, self._plan, pos, ft)
+        errs = [x for x in errs if (x[0], x[1]) in {(e.parent, e.child) for e in edges}]
+        if len(errs) < len(edges):
+            return None
+        return max(e for _, _, e in errs) if errs else None
+
+    def wait(self, what: str, pred, timeout_run_s: float, poll_s: float = 0.05):
+        """Poll pred(statuses, states) until true; timeout in run seconds; returns the snapshot."""
+        end = time.monotonic() + timeout_run_s / self.speed
+        while True:
+            snap = self.snapshot()
+            if pred(*snap):
+                return snap
+            if time.monotonic() > end:
+                brief = {k: (v.get("phase"), v.get("mode"), v.get("failsafe"), v.get("degraded"))
+                         for k, v in snap[0].items()}
+                raise AssertionError(f"timed out waiting for {what}; statuses {brief}; problems {self.problems()}")
+            time.sleep(poll_s)
+
+
+# ------------------------------------------------------------------------------------------ ground bridge
+
+
+class GroundBridge:
+    """The operator inside the ground namespace: `python -m tests.netns ground` (JSON lines both ways)."""
+
+    def __init__(self, fleet: ProcFleet, prefix: list[str], zenoh_args: list[str]):
+        from agent import wire
+
+        self._wire = wire
+        self.clock = fleet.clock
+        argv = prefix + [sys.executable, "-m", "tests.netns", "ground", "--fleet", fleet.sc.fleet, *zenoh_args,
+                         "--marker", fleet.marker]
+        self.p = subprocess.Popen(argv, cwd=ROOT, stdin=subprocess.PIPE, stdout=subprocess.PIPE,
+                                  stderr=open(fleet.dir / "logs" / "ground.log", "ab"), text=True,
+                                  env={**os.environ, **fleet._env()}, start_new_session=True)
+        self.lock = threading.Lock()
+        self.statuses: dict[int, dict] = {}
+        self.states: dict[int, dict] = {}
+        self._th = threading.Thread(target=self._read, daemon=True)
+        self._th.start()
+
+    def _read(self) -> None:
+        for line in self.p.stdout:
+            try:
+                m = json.loads(line)
+            except ValueError:
+                continue
+            with self.lock:
+                self.statuses = {int(k): v for k, v in m["statuses"].items()}
+                self.states = {int(k): v for k, v in m["states"].items()}
+
+    def snapshot(self):
+        with self.lock:
+            return dict(self.statuses), dict(self.states)
+
+    def send(self, cmd: str, **fields):
+        c = self._wire.Command(cmd, uuid.uuid4().hex[:12], self.clock.now(), **fields)
+        self.resend(c)
+        return c
+
+    def resend(self, c) -> None:
+        self.p.stdin.write(json.dumps(c.to_map()) + "\n")
+        self.p.stdin.flush()
+
+    def close(self) -> None:
+        try:
+            self.p.stdin.close()
+        except OSError:
+            pass
+        try:
+            self.p.wait(timeout=5)
+        except subprocess.TimeoutExpired:
+            os.killpg(self.p.pid, signal.SIGKILL)
+            self.p.wait(timeout=5)
+
+
+def _ground_main(argv: list[str]) -> int:
+    """Operator relay: commands (JSON maps) from stdin to `cmd`; statuses and states to stdout, 20 Hz."""
+    import argparse
+
+    from agent import wire
+    from agent.clock import clock_from_args
+    from launcher.operator import Operator
+
+    p = argparse.ArgumentParser()
+    p.add_argument("--fleet", required=True)
+    p.add_argument("--zenoh")
+    p.add_argument("--marker")
+    a = p.parse_args(argv)
+    clock = clock_from_args()
+    op = Operator(a.fleet, clock, zenoh_file=a.zenoh)
+    done = threading.Event()
+
+    def commands() -> None:
+        for line in sys.stdin:
+            c = wire.command_from_map(json.loads(line))
+            if c is not None:
+                op.resend(c)
+        done.set()
+
+    threading.Thread(target=commands, daemon=True).start()
+    try:
+        while not done.wait(0.05):
+            st, sa = op.snapshot()
+            sys.stdout.write(json.dumps({"statuses": st, "states": sa}, default=str) + "\n")
+            sys.stdout.flush()
+    except BrokenPipeError:
+        pass
+    finally:
+        op.close()
+    return 0
+
+
+if __name__ == "__main__":
+    if sys.argv[1:2] == ["ground"]:
+        sys.exit(_ground_main(sys.argv[2:]))
+    sys.exit(f"usage: {sys.argv[0]} ground --fleet F [--zenoh CFG]")

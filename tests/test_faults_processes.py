@@ -175,7 +175,7 @@ def test_sim_kill_agent_reports_autopilot_lost_and_others_fly_on(tmp_path):
         # the status t is the agent's clock when it noticed (or just after: status is sent at once on change)
         detect_s = st[3]["t"] - t_kill_run
         print(f"\nagent 3 reported autopilot_lost {detect_s:.3f} s (run) after its sim died")
-X
+        assert detect_s <= 1.5  # the heartbeat timeout, counted from the last heartbeat (<= 1 s before the kill)
         assert st[3]["ready"] is False
         with fleet.taps[3].lock:
             n3 = fleet.taps[3].setpoints

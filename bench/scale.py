@@ -1,0 +1,259 @@
+"""Real-time scale benchmark: N `formation-agent` + N `formation-sim` processes on this machine.
+
+    python -m bench.scale --vehicles N --rate HZ --duration S [--json]
+
+Flies the generated N-vehicle scenario (bench/scenario_gen.py: leader + followers with 1-3 lower-id parents)
+as `formation launch` does (launcher.launch.MultiProcessFleet processes, launcher.sequence.Sequencer commands:
+ready -> takeoff -> start -> land), without the recorder, at 1 kHz physics and HZ control, real time.
+Measurement window: S seconds of the formation phase, starting 0.5 s after the start; then 2 s over which
+the formation error is sampled (10 Hz, max over edges, mean over the samples) before landing.
+
+Figures (all over the window):
+- achieved_rate_hz: ticks / run time between two statuses of each agent; min and median over agents.
+- deadline_miss_fraction: periods skipped / periods due, summed over agents.
+- state_age_ms: receive time minus the sender's t of every accepted parent sample (the agents' latency probe,
+  agent/probe.py, 0.1 ms bins); e2e_latency_ms: the parent's sample t -> the child's setpoint leaving it.
+- cpu_percent: utime + stime from /proc/<pid>/stat, % of one core; agent and sim means, total of all of them.
+- rss_mb: VmRSS at the end of the window, max over agents and over sims.
+- zenoh_baseline_us: a bare Zenoh pub/sub pair (bench/zenoh_pair.py) of two more processes at HZ, same window.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import statistics
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+from agent.formation import FormationPlan
+from bench.scenario_gen import write
+from launcher.launch import AGENT_PORT_BASE, SIM_PORT_BASE, LaunchOptions, MultiProcessFleet, prepare
+from launcher.metrics import edge_errors_now
+from launcher.sequence import Sequencer
+from launcher.supervise import Supervisor
+
+WINDOW_LEAD_S = 0.5
+ERROR_S = 2.0
+CLK_TCK = os.sysconf("SC_CLK_TCK")
+
+
+def cpu_s(pid: int) -> float:
+    """utime + stime of a process (all its threads), s."""
+    fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
+    return (int(fields[11]) + int(fields[12])) / CLK_TCK
+
+
+def rss_mb(pid: int) -> float:
+    for line in Path(f"/proc/{pid}/status").read_text().splitlines():
+        if line.startswith("VmRSS:"):
+            return int(line.split()[1]) / 1024.0
+    return 0.0
+
+
+class BenchFleet(MultiProcessFleet):
+    """The launcher's multi-process fleet without the recorder, agents with the latency probe on."""
+
+    def start_processes(self) -> None:
+        from launcher.operator import Operator
+
+        py = sys.executable
+        scen = str(self.out / "scenario.toml")
+        env = {"FORMATION_EPOCH": repr(self.epoch), "FORMATION_SPEED": repr(self.opts.speed),
+               "PYTHONUNBUFFERED": "1", "FORMATION_PROBE": "1"}
+        clock_args = ["--epoch", repr(self.epoch), "--speed", repr(self.opts.speed)]
+        self.operator = Operator(self.sc.fleet, self.clock, self.sc.network, watch_states=False)
+        off = self.opts.port_offset
+        for v in self.sc.vehicles:
+            n = v.id - 1
+            self.children_by_role["sim"].append(self.sup.spawn(
+                f"sim-{v.id}", [py, "-m", "sim.main", "--scenario", scen, "--id", str(v.id),
+                                "--bind", f"127.0.0.1:{SIM_PORT_BASE + n + off}",
+                                "--remote", f"127.0.0.1:{AGENT_PORT_BASE + n + off}"] + clock_args, env))
+            argv = [py, "-m", "agent.main", "--scenario", scen, "--id", str(v.id), "--mavlink",
+                    f"udpin:127.0.0.1:{AGENT_PORT_BASE + n + off}"] + clock_args
+            self.children_by_role["agent"].append(self.sup.spawn(f"agent-{v.id}", argv, env))
+
+
+def _hist_diff(a: dict | None, b: dict | None) -> dict[int, int]:
+    a, b = a or {}, b or {}
+    out = {}
+    for k, n in b.items():
+        d = n - a.get(k, 0)
+        if d > 0:
+            out[int(k)] = d
+    return out
+
+
+def hist_stats_ms(h: dict[int, int], bin_ms: float = 0.1) -> dict:
+    """p50 / p99 / max of a binned histogram (bin centres; max = the top edge of the last bin)."""
+    total = sum(h.values())
+    if total == 0:
+        return {"p50": None, "p99": None, "max": None}
+    keys = sorted(h)
+    out = {}
+    for name, q in (("p50", 0.5), ("p99", 0.99)):
+        target = q * total
+        acc = 0
+        for k in keys:
+            acc += h[k]
+            if acc >= target:
+                out[name] = round((k + 0.5) * bin_ms, 2)
+                break
+    out["max"] = round((keys[-1] + 1) * bin_ms, 2)
+    return out
+
+
+def _pct(xs: list[float], q: float) -> float:
+    xs = sorted(xs)
+    return xs[min(len(xs) - 1, int(q * len(xs)))]
+
+
+def run(n: int, rate_hz: float, duration_s: float, port_offset: int = 20000, log=None) -> dict:
+    log = log or (lambda msg: None)
+    with tempfile.TemporaryDirectory(prefix="bench-scale-") as d:
+        d = Path(d)
+        src = d / "gen.toml"
+        fleet_name = f"bench{os.getpid()}"
+        write(src, n, rate_hz=rate_hz, duration_s=WINDOW_LEAD_S + duration_s + ERROR_S + 1.0, fleet=fleet_name)
+        opts = LaunchOptions(scenario=str(src), out=str(d / "run"), port_offset=port_offset, quiet=True)
+        sc, out = prepare(opts)
+        plan = FormationPlan(sc)
+        sup = Supervisor(out / "logs")
+        fleet = BenchFleet(sc, out, opts, sup)
+        zkey = f"bench/{fleet_name}/zenoh_pair"
+        zfile = d / "zenoh_pair.json"
+        try:
+            t_launch = time.monotonic()
+            fleet.start_processes()
+            py = sys.executable
+            zsub = sup.spawn("zenoh-sub", [py, "-m", "bench.zenoh_pair", "sub", "--key", zkey, "--out", str(zfile)])
+            zpub = sup.spawn("zenoh-pub", [py, "-m", "bench.zenoh_pair", "pub", "--key", zkey, "--rate",
+                                           repr(rate_hz)])
+            seq = Sequencer(sc, fleet)
+            seq.wait_until("every agent ready", lambda s: all(s.get(i, {}).get("ready") for i in seq.ids),
+                           60.0 + 2.0 * n)
+            log(f"{n} vehicles ready after {time.monotonic() - t_launch:.1f} s")
+            seq.command("takeoff")
+            seq.wait_until("every vehicle READY", seq.all_in(seq.ids, "READY"), 60.0)
+            start_t = fleet.now() + 1.0
+            seq.command("start", start_t=start_t)
+            log("formation started")
+            _sleep_until(fleet, start_t + WINDOW_LEAD_S)
+            agents = {c.name: c.pid for c in fleet.children_by_role["agent"]}
+            sims = {c.name: c.pid for c in fleet.children_by_role["sim"]}
+            st0, _ = fleet.snapshot()
+            c0 = {pid: cpu_s(pid) for pid in [*agents.values(), *sims.values()]}
+            w0 = time.monotonic()
+            wall0 = time.time()
+            _sleep_until(fleet, start_t + WINDOW_LEAD_S + duration_s)
+            c1 = {pid: cpu_s(pid) for pid in c0}
+            w1 = time.monotonic()
+            wall1 = time.time()
+            st1, _ = fleet.snapshot()
+            rss_a = max(rss_mb(p) for p in agents.values())
+            rss_s = max(rss_mb(p) for p in sims.values())
+            err = _final_error(fleet, sc, plan, start_t, ERROR_S)
+            log(f"window done; final formation error {err}")
+            problems = fleet.problems()
+            seq.land(40.0)
+        finally:
+            for z in ("zsub", "zpub"):
+                if z in locals():
+                    sup.stop([locals()[z]])
+            fleet.stop()
+            sup.stop()
+        span = w1 - w0
+        cpu = {pid: 100.0 * (c1[pid] - c0[pid]) / span for pid in c0}
+        rates, ticks, misses = [], 0, 0
+        age, e2e = {}, {}
+        for vid in sc.ids:
+            a, b = st0.get(vid), st1.get(vid)
+            if a is None or b is None or b["t"] <= a["t"]:
+                continue
+            dticks = b["loop"]["ticks"] - a["loop"]["ticks"]
+            dmiss = b["loop"]["deadline_misses"] - a["loop"]["deadline_misses"]
+            rates.append(dticks / (b["t"] - a["t"]))
+            ticks += dticks
+            misses += dmiss
+            for h, key in ((age, "age"), (e2e, "e2e")):
+                for k, v in _hist_diff((a.get("probe") or {}).get(key), (b.get("probe") or {}).get(key)).items():
+                    h[k] = h.get(k, 0) + v
+        zrows = json.loads(zfile.read_text()) if zfile.exists() else []
+        zlat = [lat * 1e6 for t, lat in zrows if wall0 <= t <= wall1]
+        age_s, e2e_s = hist_stats_ms(age), hist_stats_ms(e2e)
+        res = {
+            "vehicles": n, "rate_hz": rate_hz, "duration_s": duration_s,
+            "achieved_rate_hz": {"min": round(min(rates), 2) if rates else None,
+                                 "p50": round(statistics.median(rates), 2) if rates else None},
+            "deadline_miss_fraction": round(misses / (ticks + misses), 5) if ticks + misses else None,
+            "state_age_ms": age_s,
+            "e2e_latency_ms": {"p50": e2e_s["p50"], "p99": e2e_s["p99"]},
+            "cpu_percent": {"agent_mean": round(statistics.mean(cpu[p] for p in agents.values()), 2),
+                            "sim_mean": round(statistics.mean(cpu[p] for p in sims.values()), 2),
+                            "total": round(sum(cpu.values()), 1)},
+            "rss_mb": {"agent_max": round(rss_a, 1), "sim_max": round(rss_s, 1)},
+            "zenoh_baseline_us": {"one_way_p50": round(_pct(zlat, 0.5), 1) if zlat else None,
+                                  "one_way_p99": round(_pct(zlat, 0.99), 1) if zlat else None},
+            "formation_error_final_m": None if err is None else round(err, 4),
+        }
+        if len(rates) < n or problems:
+            log(f"warning: statuses of {len(rates)}/{n} agents; problems: {problems}")
+        return res
+
+
+def _sleep_until(fleet, t: float) -> None:
+    while True:
+        left = t - fleet.now()
+        if left <= 0:
+            return
+        time.sleep(min(left, 0.2))
+
+
+def _final_error(fleet, sc, plan, start_t: float, seconds: float) -> float | None:
+    """Mean over 10 Hz samples of the max edge error, from the vehicles' latest published states."""
+    import msgpack
+
+    latest: dict[int, tuple] = {}
+
+    def cb(sample) -> None:
+        try:
+            m = msgpack.unpackb(sample.payload.to_bytes())
+            latest[int(m["id"])] = tuple(m["p"])
+        except Exception:
+            pass
+
+    sub = fleet.operator._session.declare_subscriber(f"formation/{sc.fleet}/vehicle/*/state", cb)
+    try:
+        time.sleep(0.2)
+        errs = []
+        end = time.monotonic() + seconds
+        while time.monotonic() < end:
+            e = edge_errors_now(sc, plan, dict(latest), fleet.now() - start_t)
+            if len(e) == len(sc.edges):
+                errs.append(max(x[2] for x in e))
+            time.sleep(0.1)
+    finally:
+        sub.undeclare()
+    return statistics.mean(errs) if errs else None
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(prog="python -m bench.scale", description=__doc__.splitlines()[0])
+    ap.add_argument("--vehicles", type=int, default=16)
+    ap.add_argument("--rate", type=float, default=100.0, help="control rate, Hz")
+    ap.add_argument("--duration", type=float, default=20.0, help="measurement window, s")
+    ap.add_argument("--port-offset", type=int, default=20000, help="shifts the MAVLink ports (default 20000)")
+    ap.add_argument("--json", action="store_true")
+    a = ap.parse_args(argv)
+    res = run(a.vehicles, a.rate, a.duration, a.port_offset,
+              log=None if a.json else (lambda m: print(f"[bench.scale] {m}", file=sys.stderr, flush=True)))
+    print(json.dumps(res) if a.json else json.dumps(res, indent=1))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

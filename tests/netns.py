@@ -5,11 +5,15 @@ one, a MAVLink tap between each agent and its simulator, and Linux network names
   and decodes them: every setpoint the agent sends is checked (finite, thrust in [0, 1], unit quaternion, tilt,
   acceleration limits), and the sim's HEARTBEAT modes and STATUSTEXT lines are kept with their wall times. It
   sees what the wire carries, so it also sees the sim failing safe after its agent died.
-- `NetLab`: namespaces `<prefix>-sw` (a bridge), `<prefix>-g` (the ground: recorder, operator) and
-  `<prefix>-v<id>` (one vehicle: agent + sim), each joined to the bridge by a veth pair, on 10.77.0.0/24 that
-  exists only inside them; `tc netem` impairments and partitions per vehicle. Nothing is created in the
-  root namespace (the veth pairs are created inside the namespaces). `close()` kills what runs inside and
-  deletes everything; it is idempotent and runs from the tests' finalizers.
+- `NetLab`: namespaces `<prefix>-sw` (the switch), `<prefix>-g` (the ground: recorder, operator) and
+  `<prefix>-v<id>` (one vehicle: agent + sim), each joined to the switch by a veth pair, on 10.77.0.0/24 that
+  exists only inside them. Nothing is created in the root namespace (the veth pairs are born inside the
+  namespaces). `close()` kills what runs inside and deletes everything; it runs from the tests' finalizers.
+  The switch is `python -m tests.netns switch` inside `<prefix>-sw`: an Ethernet switch on AF_PACKET
+  sockets (MAC learning, flooding) that applies netem's model to every frame it forwards - Bernoulli loss
+  and a uniform delay `delay +- jitter`, drawn per frame (so frames may reorder, as with netem) - and cuts
+  a port for a partition. It stands in for a kernel bridge + `tc qdisc netem`, because the kernels these
+  tests run on (Firecracker guests) are built without sch_netem ("Specified qdisc kind is unknown").
 - `ProcFleet`: starts sims, agents and the recorder (optionally inside a NetLab), and offers the
   launcher's `FleetIO` (launcher.sequence) so that a test sequences the flight with the launcher's own
   `Sequencer` while it kills, restarts and impairs things in between. On loopback the operator is an in-process
@@ -192,8 +196,19 @@ def netns_unavailable() -> str | None:
     return None
 
 
+# veth hands frames on with the checksum still to be filled in (tx checksum offload) and TCP segments of
+# up to 64 kB (TSO): a switch that re-sends frames needs finished ones. No ethtool here: ETHTOOL_STXCSUM
+# through SIOCETHTOOL turns the checksum offload off (and with it SG and TSO, which depend on it).
+_NO_TX_OFFLOAD = """
+import ctypes, fcntl, socket, struct
+ev = ctypes.create_string_buffer(struct.pack("II", 0x17, 0))
+with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
+    fcntl.ioctl(s.fileno(), 0x8946, struct.pack("16sP", b"eth0", ctypes.addressof(ev)))
+"""
+
+
 class NetLab:
-    """A bridge namespace, a ground namespace and one namespace per vehicle, 10.77.0.0/24 inside only."""
+    """A switch namespace, a ground namespace and one namespace per vehicle, 10.77.0.0/24 inside only."""
 
     GROUND = "g"
 
@@ -202,7 +217,7 @@ class NetLab:
         self.sw = f"{self.prefix}-sw"
         self.members = [self.GROUND] + [str(v) for v in vehicle_ids]
         self.created: list[str] = []
-        self.impair: dict[str, str] = {}
+        self.switch: subprocess.Popen | None = None
         try:
             self._build()
         except Exception:
@@ -219,8 +234,7 @@ class NetLab:
         _run("ip", "netns", "add", self.sw)
         self.created.append(self.sw)
         _run("ip", "-n", self.sw, "link", "set", "lo", "up")
-        _run("ip", "-n", self.sw, "link", "add", "br0", "type", "bridge")
-        _run("ip", "-n", self.sw, "link", "set", "br0", "up")
+        _run("ip", "netns", "exec", self.sw, "sysctl", "-qw", "net.ipv6.conf.all.disable_ipv6=1", check=False)
         for m in self.members:
             ns = self.ns(m)
             _run("ip", "netns", "add", ns)
@@ -230,35 +244,46 @@ class NetLab:
             _run("ip", "-n", ns, "link", "add", "eth0", "type", "veth", "peer", "name", f"p{m}", "netns", self.sw)
             _run("ip", "-n", ns, "addr", "add", f"{self.addr(m)}/24", "dev", "eth0")
             _run("ip", "-n", ns, "link", "set", "eth0", "up")
-            _run("ip", "-n", self.sw, "link", "set", f"p{m}", "master", "br0")
+            _run("ip", "netns", "exec", ns, sys.executable, "-c", _NO_TX_OFFLOAD)
             _run("ip", "-n", self.sw, "link", "set", f"p{m}", "up")
+        ports = [f"p{m}" for m in self.members]
+        self.switch = subprocess.Popen(["ip", "netns", "exec", self.sw, sys.executable, "-m", "tests.netns",
+                                        "switch", *ports], cwd=ROOT, stdin=subprocess.PIPE, stdout=subprocess.PIPE,
+                                       text=True, start_new_session=True)
+        line = self.switch.stdout.readline()
+        if not line.startswith("switch ready"):
+            raise RuntimeError(f"the lab switch did not start: {line!r}")
 
     def exec_prefix(self, member) -> list[str]:
         return ["ip", "netns", "exec", self.ns(member)]
 
-    def _qdisc(self, ns: str, dev: str, spec: str | None) -> None:
-        if spec:
-            _run("ip", "netns", "exec", ns, "tc", "qdisc", "replace", "dev", dev, "root", "netem", *spec.split())
-        else:
-            _run("ip", "netns", "exec", ns, "tc", "qdisc", "del", "dev", dev, "root", check=False)
+    def _ctl(self, **m) -> None:
+        self.switch.stdin.write(json.dumps(m) + "\n")
+        self.switch.stdin.flush()
+        assert self.switch.stdout.readline().startswith("ok"), "the lab switch did not confirm"
 
-    def impair_all(self, spec: str) -> None:
-        """netem on every member's egress (vehicle -> bridge): each packet between two members crosses it once."""
+    def impair_all(self, loss: float, delay_s: float, jitter_s: float) -> None:
+        """netem's model on every port: each frame between two members is impaired once, at the switch."""
         for m in self.members:
-            self.impair[m] = spec
-            self._qdisc(self.ns(m), "eth0", spec)
+            self._ctl(port=f"p{m}", loss=loss, delay=delay_s, jitter=jitter_s)
 
     def partition(self, member) -> None:
-        """Cut one member off both ways (100 % loss at its own egress and at the bridge port towards it)."""
-        self._qdisc(self.ns(member), "eth0", "loss 100%")
-        self._qdisc(self.sw, f"p{member}", "loss 100%")
+        """Cut one member off, both ways."""
+        self._ctl(port=f"p{member}", cut=True)
 
     def heal(self, member) -> None:
-        self._qdisc(self.ns(member), "eth0", self.impair.get(str(member)))
-        self._qdisc(self.sw, f"p{member}", None)
+        self._ctl(port=f"p{member}", cut=False)
+
+    def stats(self) -> dict:
+        self.switch.stdin.write(json.dumps({"stats": True}) + "\n")
+        self.switch.stdin.flush()
+        return json.loads(self.switch.stdout.readline())
 
     def close(self) -> None:
-        """Kill everything that runs inside, delete the namespaces (veth pairs and the bridge go with them)."""
+        """Kill everything that runs inside, delete the namespaces (the veth pairs go with them)."""
+        if self.switch is not None and self.switch.poll() is None:
+            self.switch.kill()
+            self.switch.wait(timeout=5)
         for ns in reversed(self.created):
             r = _run("ip", "netns", "pids", ns, check=False)
             for pid in r.stdout.split():
@@ -280,11 +305,18 @@ class NetLab:
         r = _run("ip", "netns", "list", check=False)
         return [line.split()[0] for line in r.stdout.splitlines() if line.startswith(self.prefix)]
 
-    def zenoh_file(self, member, path: Path, peers) -> Path:
-        """Peer config for `member`: listen on its own address, connect to the others', no multicast."""
-        me = self.addr(member)
-        cfg = {"mode": "peer", "listen": {"endpoints": [f"tcp/{me}:7447"]},
-               "connect": {"endpoints": [f"tcp/{self.addr(p)}:7447" for p in peers if str(p) != str(member)]},
+    def endpoint(self, member, role: str = "") -> str:
+        """Each Zenoh session's listener: vehicles on <addr>:7447; on the ground the recorder 7447, operator 7448."""
+        return f"tcp/{self.addr(member)}:{7448 if role == 'operator' else 7447}"
+
+    def all_endpoints(self) -> list[str]:
+        return [self.endpoint(m) for m in self.members] + [self.endpoint(self.GROUND, "operator")]
+
+    def zenoh_file(self, member, path: Path, role: str = "") -> Path:
+        """Peer config: listen on its own address only, connect to every other session's, no multicast."""
+        me = self.endpoint(member, role)
+        cfg = {"mode": "peer", "listen": {"endpoints": [me]},
+               "connect": {"endpoints": [e for e in self.all_endpoints() if e != me]},
                "scouting": {"multicast": {"enabled": False}, "gossip": {"enabled": True}}}
         path.write_text(json.dumps(cfg, indent=1))
         return path
@@ -334,11 +366,10 @@ class ProcFleet:
     def _prefix(self, member) -> list[str]:
         return self.lab.exec_prefix(member) if self.lab else []
 
-    def _zenoh_args(self, member) -> list[str]:
+    def _zenoh_args(self, member, role: str = "") -> list[str]:
         if self.lab is None:
             return []
-        peers = self.lab.members
-        return ["--zenoh", str(self.lab.zenoh_file(member, self.dir / f"zenoh-{member}.json5", peers))]
+        return ["--zenoh", str(self.lab.zenoh_file(member, self.dir / f"zenoh-{member}{role}.json5", role))]
 
     def spawn(self, name: str, argv: list[str], member=None):
         child = self.sup.spawn(name, self._prefix(member) + argv, self._env())
@@ -361,7 +392,7 @@ class ProcFleet:
 
             self.operator = Operator(self.sc.fleet, self.clock, self.sc.network)
         else:
-            self.ground = GroundBridge(self, self._prefix(NetLab.GROUND), self._zenoh_args(NetLab.GROUND))
+            self.ground = GroundBridge(self, self._prefix(NetLab.GROUND), self._zenoh_args(NetLab.GROUND, "operator"))
         if self.want_recorder:
             self.wait_log_line("recorder", "recorder: recording", 30.0)
 
@@ -492,6 +523,35 @@ class ProcFleet:
             return None
         return max(e for _, _, e in errs) if errs else None
 
+    def logged_error(self, t_from: float, t_to: float, step_s: float = 0.02):
+        """The formation error as report.json computes it (tracks interpolated on the senders' t), from the
+        recorder's log as written so far, on a grid over [t_from, t_to] run seconds; numpy array (NaN = a
+        vehicle of some edge has no state there)."""
+        import numpy as np
+
+        from launcher.metrics import formation_error_series
+        from launcher.rundata import load_run
+
+        self.wait_log_flush(t_to)
+        run = load_run(self.dir)
+        grid = np.arange(t_from, t_to, step_s)
+        return formation_error_series(run.scenario, run.plan, run.tracks, run.start_t, grid).error_m
+
+    def wait_log_flush(self, t_run: float) -> None:
+        """Until the log holds states up to run time t_run (the recorder flushes every 0.5 s wall)."""
+        from launcher.logfile import read_log
+
+        end = time.monotonic() + 10.0
+        while time.monotonic() < end:
+            try:
+                log = read_log(self.log)
+                ts = [m.data.get("t", 0) for m in log.messages[-200:] if m.topic.endswith("/state")]
+                if ts and max(ts) >= t_run:
+                    return
+            except Exception:
+                pass
+            time.sleep(0.2)
+
     def wait(self, what: str, pred, timeout_run_s: float, poll_s: float = 0.05):
         """Poll pred(statuses, states) until true; timeout in run seconds; returns the snapshot."""
         end = time.monotonic() + timeout_run_s / self.speed
@@ -600,7 +660,80 @@ def _ground_main(argv: list[str]) -> int:
     return 0
 
 
+def _switch_main(ports: list[str]) -> int:
+    """The lab's Ethernet switch (runs inside the switch namespace). stdin: JSON control lines
+    {"port", "loss", "delay", "jitter"} | {"port", "cut": bool} | {"stats": true}; each answered on stdout."""
+    import heapq
+    import random
+
+    ETH_P_ALL, PACKET_OUTGOING = 0x0003, 4
+    socks = {}
+    for p in ports:
+        s = socket.socket(socket.AF_PACKET, socket.SOCK_RAW, socket.htons(ETH_P_ALL))
+        s.bind((p, 0))
+        s.setblocking(False)
+        socks[p] = s
+    by_fd = {s.fileno(): p for p, s in socks.items()}
+    cfg = {p: {"loss": 0.0, "delay": 0.0, "jitter": 0.0, "cut": False} for p in ports}
+    stats = {"forwarded": 0, "dropped_loss": 0, "dropped_cut": 0}
+    macs: dict[bytes, str] = {}
+    rng = random.Random(7)
+    queue: list[tuple[float, int, str, bytes]] = []
+    n = 0
+    print("switch ready", flush=True)
+    stdin = sys.stdin.fileno()
+    while True:
+        timeout = max(0.0, queue[0][0] - time.monotonic()) if queue else 0.2
+        r, _, _ = select.select([stdin, *socks.values()], [], [], timeout)
+        for s in r:
+            if s == stdin:
+                line = sys.stdin.readline()
+                if not line:
+                    return 0
+                m = json.loads(line)
+                if m.get("stats"):
+                    print(json.dumps(stats), flush=True)
+                    continue
+                cfg[m["port"]].update({k: v for k, v in m.items() if k != "port"})
+                print("ok", flush=True)
+                continue
+            src = by_fd[s.fileno()]
+            while True:
+                try:
+                    frame, addr = s.recvfrom(65535)
+                except (BlockingIOError, InterruptedError):
+                    break
+                if addr[2] == PACKET_OUTGOING or len(frame) < 14:
+                    continue  # our own transmissions on this port
+                dst_mac, src_mac = frame[0:6], frame[6:12]
+                macs[src_mac] = src
+                out = [macs[dst_mac]] if dst_mac in macs else [p for p in ports if p != src]
+                c = cfg[src]
+                for dst in out:
+                    if dst == src:
+                        continue
+                    if c["cut"] or cfg[dst]["cut"]:
+                        stats["dropped_cut"] += 1
+                        continue
+                    if c["loss"] and rng.random() < c["loss"]:
+                        stats["dropped_loss"] += 1
+                        continue
+                    d = c["delay"] + (rng.uniform(-c["jitter"], c["jitter"]) if c["jitter"] else 0.0)
+                    n += 1
+                    heapq.heappush(queue, (time.monotonic() + max(0.0, d), n, dst, frame))
+        now = time.monotonic()
+        while queue and queue[0][0] <= now:
+            _, _, dst, frame = heapq.heappop(queue)
+            try:
+                socks[dst].send(frame)
+                stats["forwarded"] += 1
+            except OSError:
+                pass
+
+
 if __name__ == "__main__":
     if sys.argv[1:2] == ["ground"]:
         sys.exit(_ground_main(sys.argv[2:]))
-    sys.exit(f"usage: {sys.argv[0]} ground --fleet F [--zenoh CFG]")
+    if sys.argv[1:2] == ["switch"]:
+        sys.exit(_switch_main(sys.argv[2:]))
+    sys.exit(f"usage: {sys.argv[0]} ground --fleet F [--zenoh CFG] | switch PORT...")

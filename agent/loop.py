@@ -30,7 +30,7 @@ from agent.scenario import Scenario
 STATUS_PERIOD_S = 0.5
 HOLD_DAMPING_PER_S = 1.0  # hold setpoint: a = -k v, m/s^2 per m/s
 HOLD_ACCEL_MAX = 2.0  # m/s^2
-LATE_JOIN_QUERIES_AT_S = (0.0, 1.0, 2.5)  # after start, while nothing has been commanded
+LATE_JOIN_QUERIES_AT_S = (0.0, 0.3, 1.0, 2.5)  # after start, while nothing has been commanded (0.3: discovery)
 JITTER_WINDOW = 1000
 GOTO_DEFAULT_S = 5.0
 CLOCK_PING_PERIOD_S = 1.0  # ping each parent's clock this often (run clock) ...
@@ -360,6 +360,10 @@ class Agent:
                 link.arm(now)
             return
         if not self._takeoff_sent:
+            if link.mode == AUTO_LOITER and link.landed_state == 2:  # airborne in Hold (a restarted agent)
+                self.failsafe = None
+                self._enter(Phase.READY, now)
+                return
             self._takeoff_sent = True
             self._takeoff_z = link.p_world[2] if link.p_world is not None else None
             link.takeoff(self.sc.takeoff_altitude, now)

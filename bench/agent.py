@@ -1,0 +1,237 @@
+"""Agent micro-benchmarks and start-up time: `python -m bench.agent [--json] [--startup-runs K]`.
+
+Micro-benchmarks (plain loops in this process, median of 5 repetitions, us per call):
+- control_law_us: agent.controller.VehicleController.update of vehicle 8 of the generated 8-vehicle scenario
+  (3 parents: 4, 6, 7), formation time advancing at 50 Hz;
+- state_encode_us / state_decode_us: agent.wire.StateEncoder.encode and StateValidator.decode (full
+  validation, increasing seq) of one state with acceleration;
+- setpoint_encode_us: agent.mavlink_link.MavlinkLink.send_attitude (checks, frame change, pymavlink pack +
+  CRC) into a transport that drops the bytes.
+
+Start-up to first setpoint, defined as: a restarted agent of an airborne vehicle. A real `formation-sim`
+process (1 kHz physics, real time) is armed, taken off and left hovering in Hold by this benchmark; the fleet
+is in its formation phase (a Zenoh queryable here answers the late-join query with the fleet's last `start`
+command). Then `formation-agent` for that vehicle is exec'd; the figure is the wall time from the exec to the
+first SET_ATTITUDE_TARGET arriving at the simulator's port (this process relays the UDP datagrams between
+the two and stamps them). Also reported: exec -> the agent's first MAVLink datagram (its process is up, the
+scenario loaded, Zenoh open). Median of --startup-runs runs.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import os
+import socket
+import statistics
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+from pymavlink.dialects.v20 import common as mavlink
+
+from agent import wire
+from agent.controller import VehicleController
+from agent.formation import FormationPlan
+from agent.scenario import load_scenario
+from bench.scenario_gen import write
+
+VID = 8
+
+
+def _median_us(fn, n: int, reps: int = 5) -> float:
+    out = []
+    for _ in range(reps):
+        t0 = time.perf_counter()
+        fn(n)
+        out.append((time.perf_counter() - t0) / n * 1e6)
+    return round(statistics.median(out), 2)
+
+
+def micro(scenario_path: Path) -> dict:
+    sc = load_scenario(scenario_path)
+    plan = FormationPlan(sc)
+    ctl = VehicleController(sc, VID, plan)
+    parents = {p: ((0.1 * p, 1.5, 1.0), (0.0, 0.01, 0.0)) for p in (e.parent for e in sc.parents(VID))}
+    assert len(parents) == 3
+    p, v = (0.3, 3.2, 0.9), (0.01, -0.02, 0.0)
+
+    def control(n):
+        t = 0.0
+        for _ in range(n):
+            t += 0.02
+            ctl.update(t, p, v, parents, 0.02)
+
+    enc = wire.StateEncoder(VID)
+
+    def encode(n):
+        for k in range(n):
+            enc.encode(1000.0 + k, p, v, (0.1, 0.2, 0.3), "FORMATION")
+
+    msgs = [wire.StateEncoder(VID, run=7).encode(1000.0 + k * 0.01, p, v, (0.1, 0.2, 0.3), "FORMATION")
+            for k in range(20000)]
+    # StateEncoder numbers from 0 each time: rebuild with increasing seq.
+    e2 = wire.StateEncoder(VID, run=7)
+    msgs = [e2.encode(1000.0 + k * 0.01, p, v, (0.1, 0.2, 0.3), "FORMATION") for k in range(20000)]
+    state = {"i": 0}
+
+    def decode(n):
+        val = wire.StateValidator()
+        for k in range(n):
+            val.decode(VID, msgs[k])
+        state["i"] += 1
+
+    from agent.clock import ManualClock
+    from agent.mavlink_link import MavlinkLink
+
+    class _Null:
+        def send(self, data):
+            pass
+
+        def recv(self):
+            return []
+
+    link = MavlinkLink(_Null(), ManualClock(1000.0), sysid=VID)
+    q = (0.9998, 0.01, -0.01, 0.0099)
+
+    def setpoint(n):
+        for _ in range(n):
+            link.send_attitude(q, 0.47, 1000.5)
+
+    return {"control_law_us": _median_us(control, 5000), "state_encode_us": _median_us(encode, 20000),
+            "state_decode_us": _median_us(decode, 20000), "setpoint_encode_us": _median_us(setpoint, 20000)}
+
+
+# ----------------------------------------------------------------------------------------------- start-up
+
+
+def _free_port() -> int:
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def _msgid(b: bytes) -> int | None:
+    if len(b) >= 10 and b[0] == 0xFD:
+        return b[7] | (b[8] << 8) | (b[9] << 16)
+    if len(b) >= 6 and b[0] == 0xFE:
+        return b[5]
+    return None
+
+
+def startup(scenario_path: Path, fleet: str) -> dict:
+    """One run: airborne sim in Hold, fleet in formation, exec the agent; times in s."""
+    import zenoh
+
+    from agent.bus import lastcmd_key, zenoh_config
+    from sim.testing import Client
+
+    sc = load_scenario(scenario_path)
+    sim_port, relay_port, agent_port = _free_port(), _free_port(), _free_port()
+    sim = subprocess.Popen([sys.executable, "-m", "sim.main", "--scenario", str(scenario_path), "--id", str(VID),
+                            "--bind", f"127.0.0.1:{sim_port}", "--remote", f"127.0.0.1:{relay_port}"],
+                           stderr=subprocess.DEVNULL)
+    sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    sock.bind(("127.0.0.1", relay_port))
+    sock.settimeout(0.05)
+    sim_addr, agent_addr = ("127.0.0.1", sim_port), ("127.0.0.1", agent_port)
+    agent = None
+
+    class _T:
+        def send(self, data):
+            sock.sendto(data, sim_addr)
+
+        def recv(self):
+            out = []
+            try:
+                while True:
+                    out.append(sock.recv(65535))
+                    sock.settimeout(0.0)
+            except (BlockingIOError, TimeoutError, OSError):
+                pass
+            sock.settimeout(0.05)
+            return out
+
+    try:
+        client = Client(_T(), VID)
+        deadline = time.monotonic() + 20.0
+        while not client.of_type("HEARTBEAT") and time.monotonic() < deadline:
+            client.poll()
+        client.command(mavlink.MAV_CMD_COMPONENT_ARM_DISARM, 1)
+        client.command(mavlink.MAV_CMD_NAV_TAKEOFF, *([math.nan] * 7))
+        while time.monotonic() < deadline:
+            client.poll()
+            hb = [m for m in client.received if m.get_type() == "HEARTBEAT"]
+            lp = [m for m in client.received if m.get_type() == "LOCAL_POSITION_NED"]
+            if hb and lp and hb[-1].custom_mode == 0x03040000 and lp[-1].z < -0.8:
+                break
+        else:
+            raise RuntimeError("the simulated vehicle did not reach Hold at take-off altitude")
+        with zenoh.open(zenoh_config(sc.network)) as zs:
+            now = time.time()
+            start = wire.Command("start", "bench-start", now - 5.0, start_t=now - 4.0)
+            data = wire.encode_command(start)
+            qb = zs.declare_queryable(lastcmd_key(sc.fleet, 1), lambda q: q.reply(lastcmd_key(sc.fleet, 1), data))
+            sock.settimeout(0.01)
+            t_exec = time.monotonic()
+            agent = subprocess.Popen([sys.executable, "-m", "agent.main", "--scenario", str(scenario_path),
+                                      "--id", str(VID), "--mavlink", f"udpin:127.0.0.1:{agent_port}"],
+                                     stderr=subprocess.DEVNULL, stdout=subprocess.DEVNULL)
+            first_any = first_sp = None
+            end = t_exec + 15.0
+            while first_sp is None and time.monotonic() < end:
+                try:
+                    b, addr = sock.recvfrom(65535)
+                except (TimeoutError, BlockingIOError):
+                    continue
+                t = time.monotonic()
+                if addr == sim_addr:
+                    sock.sendto(b, agent_addr)
+                    continue
+                if first_any is None:
+                    first_any = t
+                sock.sendto(b, sim_addr)
+                if _msgid(b) == mavlink.MAVLINK_MSG_ID_SET_ATTITUDE_TARGET:
+                    first_sp = t
+            qb.undeclare()
+    finally:
+        for p in (agent, sim):
+            if p is not None:
+                p.terminate()
+                try:
+                    p.wait(timeout=5.0)
+                except subprocess.TimeoutExpired:
+                    p.kill()
+        sock.close()
+    if first_sp is None:
+        raise RuntimeError("the agent sent no SET_ATTITUDE_TARGET within 15 s")
+    return {"to_first_mavlink_s": first_any - t_exec, "to_first_setpoint_s": first_sp - t_exec}
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(prog="python -m bench.agent", description=__doc__.splitlines()[0])
+    ap.add_argument("--json", action="store_true")
+    ap.add_argument("--startup-runs", type=int, default=3)
+    a = ap.parse_args(argv)
+    with tempfile.TemporaryDirectory() as d:
+        path = Path(d) / "bench8.toml"
+        fleet = f"benchagent{os.getpid()}"
+        write(path, 8, rate_hz=50.0, fleet=fleet)
+        res = micro(path)
+        runs = [startup(path, fleet) for _ in range(a.startup_runs)]
+    res["startup_to_first_setpoint_s"] = round(statistics.median(r["to_first_setpoint_s"] for r in runs), 3)
+    res["startup_to_first_mavlink_s"] = round(statistics.median(r["to_first_mavlink_s"] for r in runs), 3)
+    res["startup_runs"] = [round(r["to_first_setpoint_s"], 3) for r in runs]
+    if a.json:
+        print(json.dumps(res))
+    else:
+        for k, v in res.items():
+            print(f"{k}: {v}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

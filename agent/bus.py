@@ -187,7 +187,8 @@ class ZenohBus:
         self.vid = vid
         self.clock = clock
         self.parents = tuple(parents)
-        self._states: deque[tuple[int, float, bytes]] = deque(maxlen=INBOX * max(1, len(self.parents)))
+        # One inbox per parent: a flood on one parent's key must not push the other parents' samples out.
+        self._inboxes: dict[int, deque[tuple[int, float, bytes]]] = {p: deque(maxlen=INBOX) for p in self.parents}
         self._alive: deque[tuple[int, bool]] = deque(maxlen=256)
         self._cmds: deque[bytes] = deque(maxlen=CMD_INBOX)
         self._last_cmd: bytes | None = None
@@ -214,7 +215,7 @@ class ZenohBus:
 
     # Callbacks run on Zenoh's threads: only take bytes and append (deque.append is atomic under the GIL).
     def _on_state_cb(self, parent: int) -> Callable:
-        states, clock = self._states, self.clock
+        states, clock = self._inboxes[parent], self.clock
 
         def cb(sample) -> None:
             states.append((parent, clock.now(), sample.payload.to_bytes()))
@@ -263,8 +264,16 @@ class ZenohBus:
     def publish_status(self, data: bytes) -> None:
         self.pub_status.put(data)
 
+    @property
+    def _states(self) -> list[tuple[int, float, bytes]]:
+        """Every parent's pending samples (a snapshot; list(deque) copies atomically under the GIL)."""
+        return [x for q in self._inboxes.values() for x in list(q)]
+
     def drain_states(self):
-        return _drain(self._states)
+        out = []
+        for q in self._inboxes.values():
+            out += _drain(q)
+        return out
 
     def drain_liveliness(self):
         return _drain(self._alive)
@@ -378,7 +387,9 @@ class MemoryBus:
         if not self.closed:
             self.hub._put(status_key(self.fleet, self.vid), self.vid, data)
 
-    drain_states = ZenohBus.drain_states
+    def drain_states(self):
+        return _drain(self._states)
+
     drain_liveliness = ZenohBus.drain_liveliness
     drain_commands = ZenohBus.drain_commands
 

@@ -84,6 +84,7 @@ class MavTap:
         self.statustexts: list[tuple[float, str]] = []
         self.modes: list[tuple[float, int]] = []  # (wall, custom_mode) at each change
         self.last_heartbeat_wall: float | None = None
+        self.position_ned: tuple[float, float, float] | None = None  # latest LOCAL_POSITION_NED of the sim
         self.extra_to_sim: list[bytes] = []
         self._stop = threading.Event()
         self._th = threading.Thread(target=self._run, daemon=True, name=f"mavtap-{agent_port}")
@@ -127,7 +128,9 @@ class MavTap:
         t = m.get_type()
         now = time.time()
         with self.lock:
-            if t == "HEARTBEAT":
+            if t == "LOCAL_POSITION_NED":
+                self.position_ned = (m.x, m.y, m.z)
+            elif t == "HEARTBEAT":
                 self.last_heartbeat_wall = now
                 if not self.modes or self.modes[-1][1] != m.custom_mode:
                     self.modes.append((now, m.custom_mode))
@@ -522,6 +525,37 @@ class ProcFleet:
         if len(errs) < len(edges):
             return None
         return max(e for _, _, e in errs) if errs else None
+
+    def truth_error(self, ids=None) -> float | None:
+        """The formation error from what the autopilots themselves report over MAVLink (the taps' latest
+        LOCAL_POSITION_NED, shifted by each vehicle's origin), the virtual leader on its plan: independent of
+        anything on Zenoh, so forged states cannot fake it. Loopback fleets only."""
+        from agent.formation import FormationPlan
+        from launcher.metrics import edge_errors_now
+
+        if not hasattr(self, "_plan"):
+            self._plan = FormationPlan(self.sc)
+        statuses, _ = self.snapshot()
+        start = next((s.get("start_t") for s in statuses.values() if s.get("start_t")), None)
+        ft = self.now() - start if start else 0.0
+        ids = set(ids) if ids is not None else {v.id for v in self.sc.vehicles}
+        pos = {}
+        for v in self.sc.vehicles:
+            if v.id not in ids:
+                continue
+            if v.role == "virtual":
+                pos[v.id] = self._plan.desired(v.id, max(0.0, ft))[0]
+                continue
+            tap = self.taps.get(v.id)
+            with tap.lock:
+                n = tap.position_ned
+            if n is not None:
+                o = v.origin
+                pos[v.id] = (n[1] + o[0], n[0] + o[1], -n[2] + o[2])
+        edges = [e for e in self.sc.edges if e.parent in ids and e.child in ids]
+        errs = [x for x in edge_errors_now(self.sc, self._plan, pos, ft)
+                if (x[0], x[1]) in {(e.parent, e.child) for e in edges}]
+        return max(e for _, _, e in errs) if errs and len(errs) == len(edges) else None
 
     def logged_error(self, t_from: float, t_to: float, step_s: float = 0.02):
         """The formation error as report.json computes it (tracks interpolated on the senders' t), from the

@@ -46,3 +46,32 @@ def test_killing_the_launcher_leaves_no_child(tmp_path):
     finally:
         p.kill()
         kill_all(marker)
+
+
+def test_ctrl_c_lands_the_fleet_first_then_stops(tmp_path):
+    out = tmp_path / "interrupted"
+    marker = str(out / "scenario.toml")
+    p = launch(SHORT, "--out", out, "--speed", "2", "--port-offset", "320")
+    seen = []
+    try:
+        for line in p.stdout:  # plain progress lines (stdout is not a terminal)
+            seen.append(line)
+            if "2:FORMATION 3:FORMATION" in line:
+                break
+        assert any("FORMATION" in s for s in seen), "".join(seen)
+        p.send_signal(signal.SIGINT)
+        rest, stderr = p.communicate(timeout=60)
+        assert p.returncode == 0, stderr
+        assert "interrupted: landing the fleet" in rest and "every vehicle LANDED" in rest
+        from launcher.rundata import load_run
+
+        run = load_run(out)
+        assert [c.cmd for c in run.commands if c.cmd in ("start", "land")][-2:] == ["start", "land"]
+        for vid in (2, 3):  # the vehicles are on the ground when the processes stop
+            assert run.statuses[vid][-1][1]["phase"] == "LANDED"
+            assert run.tracks[vid].p_m[-1][2] < 0.05
+        assert (out / "report.json").exists()
+        assert wait_for(lambda: not pids_with(marker), 10.0)
+    finally:
+        p.kill()
+        kill_all(marker)

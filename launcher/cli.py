@@ -71,6 +71,9 @@ def cmd_cmd(args) -> int:
                        config_file=args.zenoh, clock=clock, timeout_s=args.timeout)
     acked = ", ".join(f"{v}: {r}" for v, r in sorted(res.acked.items())) or "nobody"
     print(f"{args.command} ({res.cid}) acked by {acked}")
+    refused = {v: r for v, r in sorted(res.acked.items()) if r != "ok"}
+    for v, r in refused.items():
+        print(f"formation: vehicle {v} refused {args.command}: {r}", file=sys.stderr)
     if res.missing:
         print(f"formation: no ack within {args.timeout:g} s from vehicle(s) {', '.join(map(str, res.missing))}",
               file=sys.stderr)
@@ -78,9 +81,6 @@ def cmd_cmd(args) -> int:
     if not res.expected:
         print("formation: no agent of this fleet is alive", file=sys.stderr)
         return 1
-    refused = {v: r for v, r in sorted(res.acked.items()) if r != "ok"}
-    for v, r in refused.items():
-        print(f"formation: vehicle {v} refused {args.command}: {r}", file=sys.stderr)
     if refused and args.command == "start":
         return 3  # a refused start (e.g. clocks out of sync): the fleet is not flying the formation
     return 0

@@ -91,15 +91,21 @@ def test_garbage_udp_flood_at_a_hovering_sim(tmp_path):
                 if m.get_type() == "LOCAL_POSITION_NED":
                     zs.append(-m.z)
             time.sleep(0.05)
+        # Still answers. The socket still holds a backlog of garbage, and like PX4 the sim parses each link as one
+        # byte stream (a truncated frame's tail can swallow the next datagram's start): a client retries an
+        # unanswered command, MAVSDK every 0.5 s.
         n_acks = len(c.of_type("COMMAND_ACK"))
-        c.command(mavlink.MAV_CMD_REQUEST_MESSAGE, mavlink.MAVLINK_MSG_ID_HOME_POSITION)  # still answers
-        deadline = time.monotonic() + 3.0
-        while len(c.of_type("COMMAND_ACK")) <= n_acks and time.monotonic() < deadline:
-            c.poll()
-            time.sleep(0.02)
+        tries = 0
+        while len(c.of_type("COMMAND_ACK")) <= n_acks and tries < 10:
+            tries += 1
+            c.command(mavlink.MAV_CMD_REQUEST_MESSAGE, mavlink.MAVLINK_MSG_ID_HOME_POSITION)
+            deadline = time.monotonic() + 0.5
+            while len(c.of_type("COMMAND_ACK")) <= n_acks and time.monotonic() < deadline:
+                c.poll()
+                time.sleep(0.02)
         hb = c.of_type("HEARTBEAT")[-1]
         print(f"\n{sent} garbage datagrams in 2 s; altitude during/after {min(zs):.3f}..{max(zs):.3f} m; "
-              f"mode 0x{hb.custom_mode:08x}")
+              f"mode 0x{hb.custom_mode:08x}; command after the flood acked at try {tries}")
         assert sent > 5000 and proc.poll() is None
         assert len(c.of_type("COMMAND_ACK")) > n_acks
         assert hb.custom_mode == 0x03040000 and hb.base_mode & 128  # still armed in Hold

@@ -139,21 +139,26 @@ class StateEncoder:
 
 
 def _num(x: Any) -> bool:
+    t = type(x)
+    if t is float or t is int:  # the common case, decided without isinstance (hot: 9 calls per state)
+        return True
     return isinstance(x, int | float) and not isinstance(x, bool)
 
 
 def _vec(m: dict, key: str, limit: float, rej: Rejections, prefix: str = "") -> Vec3 | None | bool:
     """A 3-vector within +-limit, or False after counting the reason."""
     v = m.get(key)
-    if not isinstance(v, list | tuple) or len(v) != 3 or not all(_num(x) for x in v):
+    if not isinstance(v, list | tuple) or len(v) != 3:
         rej.add(prefix + "field")
         return False
-    x, y, z = float(v[0]), float(v[1]), float(v[2])
-    if not (math.isfinite(x) and math.isfinite(y) and math.isfinite(z)):
-        rej.add(prefix + "non_finite")
+    x, y, z = v
+    if not (_num(x) and _num(y) and _num(z)):
+        rej.add(prefix + "field")
         return False
-    if abs(x) > limit or abs(y) > limit or abs(z) > limit:
-        rej.add(prefix + "range")
+    x, y, z = float(x), float(y), float(z)
+    if not (-limit <= x <= limit and -limit <= y <= limit and -limit <= z <= limit):
+        # NaN fails every comparison: tell it (and inf) from a finite value out of range
+        rej.add(prefix + ("range" if math.isfinite(x) and math.isfinite(y) and math.isfinite(z) else "non_finite"))
         return False
     return (x, y, z)
 

@@ -2,6 +2,10 @@
 
 Runs the real `formation launch --inproc` machinery (InProcFleet + Sequencer: take-off, the formation phase,
 landing) on a generated N-vehicle scenario at 1 kHz physics and reports simulated seconds over wall seconds.
+
+The simulator's inner loop (sim.kernel) runs numba-compiled here when numba is importable, unless
+FORMATION_SIM_NUMBA=0 (or --no-numba); the one-off compile / cache load is done before the clock starts and
+reported as "kernel_load_s". "kernel": "numba" | "python".
 """
 
 from __future__ import annotations
@@ -17,9 +21,16 @@ from agent.scenario import load_scenario
 from bench.scenario_gen import write
 from launcher.inproc import InProcFleet
 from launcher.sequence import Sequencer
+from sim import kernel
 
 
-def run(n: int, duration_s: float, rate_hz: float) -> dict:
+def run(n: int, duration_s: float, rate_hz: float, use_numba: bool | None = None) -> dict:
+    if use_numba is None:
+        use_numba = kernel.numba_wanted(default=True)
+    t0 = time.perf_counter()
+    compiled = kernel.enable_numba() if use_numba else kernel.COMPILED
+    kernel.warm_up()
+    load_s = time.perf_counter() - t0
     with tempfile.TemporaryDirectory() as d:
         path = Path(d) / "scenario.toml"
         write(path, n, duration_s=duration_s, rate_hz=rate_hz)
@@ -31,7 +42,8 @@ def run(n: int, duration_s: float, rate_hz: float) -> dict:
         wall = time.perf_counter() - w0
         sim = fleet.now() - t0_sim
     return {"vehicles": n, "sim_seconds": round(sim, 2), "wall_seconds": round(wall, 3),
-            "realtime_factor": round(sim / wall, 2)}
+            "realtime_factor": round(sim / wall, 2), "kernel": "numba" if compiled else "python",
+            "kernel_load_s": round(load_s, 3)}
 
 
 def main(argv=None) -> int:
@@ -39,9 +51,10 @@ def main(argv=None) -> int:
     ap.add_argument("--vehicles", type=int, default=16)
     ap.add_argument("--duration", type=float, default=20.0, help="formation phase, s (plus take-off/landing)")
     ap.add_argument("--rate", type=float, default=50.0, help="control rate, Hz")
+    ap.add_argument("--no-numba", action="store_true", help="plain-Python kernel (default: numba if importable)")
     ap.add_argument("--json", action="store_true")
     args = ap.parse_args(argv)
-    res = run(args.vehicles, args.duration, args.rate)
+    res = run(args.vehicles, args.duration, args.rate, False if args.no_numba else None)
     print(json.dumps(res) if args.json else
           f"{res['vehicles']} vehicles: {res['sim_seconds']} s simulated in {res['wall_seconds']} s wall "
           f"= {res['realtime_factor']}x real time")

@@ -9,6 +9,8 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 
+from sim import kernel as K
+
 
 @dataclass(frozen=True)
 class AttitudeGains:
@@ -78,6 +80,8 @@ def q_to_euler(q):
 
 
 class AttitudeController:
+    """The arithmetic is `sim.kernel.att_update` (plain Python, or numba-compiled when enabled)."""
+
     def __init__(self, gains: AttitudeGains = AttitudeGains()):
         self.g = gains
         yw = min(1.0, max(0.0, gains.yaw_weight))
@@ -85,32 +89,13 @@ class AttitudeController:
         # PX4 compensates the yaw weight in the gain, so small yaw errors see MC_YAW_P.
         self.k = (gains.p[0], gains.p[1], gains.p[2] / yw if yw > 1e-4 else gains.p[2])
         self.rate_max = tuple(math.radians(r) for r in gains.rate_max_deg_s)
+        pa = K.new_vector(K.NPA)
+        for j, v in ((K.A_KX, self.k[0]), (K.A_KY, self.k[1]), (K.A_KZ, self.k[2]), (K.A_YAWW, yw),
+                     (K.A_RMX, self.rate_max[0]), (K.A_RMY, self.rate_max[1]), (K.A_RMZ, self.rate_max[2])):
+            pa[j] = float(v)
+        self.params = pa
 
     def update(self, q, qd, yaw_rate_ff=0.0):
         """Body-rate setpoint (rad/s, FRD) that turns attitude q towards qd."""
-        e_z = q_body_z(q)
-        e_z_d = q_body_z(qd)
-        qd_red = q_from_two_vectors(e_z, e_z_d)
-        if abs(qd_red[1]) > 1.0 - 1e-5 or abs(qd_red[2]) > 1.0 - 1e-5:
-            # Roll or pitch by 180 deg: the reduced attitude is ill-defined, take the full one.
-            qd_red = qd
-        else:
-            qd_red = q_mul(qd_red, q)
-        q_mix = q_canonical(q_mul(q_conj(qd_red), qd))
-        w = max(-1.0, min(1.0, q_mix[0]))
-        z = max(-1.0, min(1.0, q_mix[3]))
-        yw = self.yaw_w
-        qd_full = q_mul(qd_red, (math.cos(yw * math.acos(w)), 0.0, 0.0, math.sin(yw * math.asin(z))))
-        qe = q_canonical(q_mul(q_conj(q), qd_full))
-        k = self.k
-        rmax = self.rate_max
-        rates = []
-        for i in range(3):
-            r = 2.0 * qe[i + 1] * k[i]
-            rates.append(max(-rmax[i], min(rmax[i], r)))
-        if yaw_rate_ff:
-            # Feed-forward is a world-z rate: map it into the body frame (PX4 does the same).
-            w_, x_, y_, z_ = q
-            bz = (2.0 * (x_ * z_ - w_ * y_), 2.0 * (y_ * z_ + w_ * x_), 1.0 - 2.0 * (x_ * x_ + y_ * y_))
-            rates = [max(-rmax[i], min(rmax[i], rates[i] + bz[i] * yaw_rate_ff)) for i in range(3)]
-        return rates
+        return list(K.att_update(self.params, q[0], q[1], q[2], q[3], qd[0], qd[1], qd[2], qd[3],
+                                 float(yaw_rate_ff)))

@@ -17,6 +17,7 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 
+from sim import kernel
 from sim.attitude_control import AttitudeController, AttitudeGains, q_to_euler
 from sim.commander import MODE_NAMES, Commander, Params
 from sim.config import SimConfig
@@ -85,6 +86,7 @@ class SimAutopilot:
         self.yaw_rate_ff = 0.0
         self.rates_direct = None  # body-rate setpoint that bypasses the attitude loop
         self.rsp = (0.0, 0.0, 0.0)
+        self._u = kernel.new_vector(kernel.NU)  # inner-loop inputs (sim.kernel.inner)
         self.motors_on = False
         self.thrust_limited = False
         self.rejected_setpoints = 0
@@ -107,6 +109,8 @@ class SimAutopilot:
         rate = self.rate
         dt = self.dt
         n_att, n_pos = self.n_att, self.n_pos
+        u = self._u
+        inner = kernel.inner
         k = self.step_index
         while k < last:
             if k % n_pos == 0:
@@ -120,14 +124,19 @@ class SimAutopilot:
                 plant.step(0.0, 0.0, 0.0, 0.0, dt)
                 k += 1
                 continue
-            if k % n_att == 0 and self.rates_direct is None:
-                q = (plant.qw, plant.qx, plant.qy, plant.qz)
-                self.rsp = self.att.update(q, self.q_sp, self.yaw_rate_ff)
+            # Motors on: every step up to the next outer tick in one kernel call (attitude loop every n_att
+            # steps, rate loop and physics every step); the outer loop's targets are constant meanwhile.
+            q = self.q_sp
+            u[kernel.U_QW], u[kernel.U_QX], u[kernel.U_QY], u[kernel.U_QZ] = q[0], q[1], q[2], q[3]
+            u[kernel.U_THRUST] = self.thrust_sp
+            u[kernel.U_YAWFF] = self.yaw_rate_ff
+            u[kernel.U_DIRECT] = 0.0 if self.rates_direct is None else 1.0
+            u[kernel.U_LANDED] = 1.0 if self.commander.landed else 0.0
             rsp = self.rsp
-            c1, c2, c3, c4 = rate.update(self.thrust_sp, rsp[0], rsp[1], rsp[2], plant.wx, plant.wy, plant.wz,
-                                         self.commander.landed)
-            plant.step(c1, c2, c3, c4, dt)
-            k += 1
+            u[kernel.U_RSPX], u[kernel.U_RSPY], u[kernel.U_RSPZ] = rsp[0], rsp[1], rsp[2]
+            k = inner(plant.x, plant.params, rate.x, rate.params, self.att.params, u, k,
+                      min(last, (k // n_pos + 1) * n_pos), n_att, dt)
+            self.rsp = (float(u[kernel.U_RSPX]), float(u[kernel.U_RSPY]), float(u[kernel.U_RSPZ]))
         self.step_index = k
 
     @property

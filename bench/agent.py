@@ -40,9 +40,14 @@ from agent.scenario import load_scenario
 from bench.scenario_gen import write
 
 VID = 8
+LOOP_SCALE = 1.0
 
 
-def _median_us(fn, n: int, reps: int = 5) -> float:
+REPS = 5
+
+
+def _median_us(fn, n: int, reps: int | None = None) -> float:
+    reps = REPS if reps is None else reps
     out = []
     for _ in range(reps):
         t0 = time.perf_counter()
@@ -71,18 +76,12 @@ def micro(scenario_path: Path) -> dict:
         for k in range(n):
             enc.encode(1000.0 + k, p, v, (0.1, 0.2, 0.3), "FORMATION")
 
-    msgs = [wire.StateEncoder(VID, run=7).encode(1000.0 + k * 0.01, p, v, (0.1, 0.2, 0.3), "FORMATION")
-            for k in range(20000)]
-    # StateEncoder numbers from 0 each time: rebuild with increasing seq.
-    e2 = wire.StateEncoder(VID, run=7)
+    e2 = wire.StateEncoder(VID, run=7)  # increasing seq: every decode is accepted
     msgs = [e2.encode(1000.0 + k * 0.01, p, v, (0.1, 0.2, 0.3), "FORMATION") for k in range(20000)]
-    state = {"i": 0}
-
     def decode(n):
         val = wire.StateValidator()
         for k in range(n):
             val.decode(VID, msgs[k])
-        state["i"] += 1
 
     from agent.clock import ManualClock
     from agent.mavlink_link import MavlinkLink
@@ -101,8 +100,9 @@ def micro(scenario_path: Path) -> dict:
         for _ in range(n):
             link.send_attitude(q, 0.47, 1000.5)
 
-    return {"control_law_us": _median_us(control, 5000), "state_encode_us": _median_us(encode, 20000),
-            "state_decode_us": _median_us(decode, 20000), "setpoint_encode_us": _median_us(setpoint, 20000)}
+    n1, n2 = max(10, int(5000 * LOOP_SCALE)), max(10, int(20000 * LOOP_SCALE))
+    return {"control_law_us": _median_us(control, n1), "state_encode_us": _median_us(encode, n2),
+            "state_decode_us": _median_us(decode, n2), "setpoint_encode_us": _median_us(setpoint, n2)}
 
 
 # ----------------------------------------------------------------------------------------------- start-up
@@ -215,7 +215,11 @@ def main(argv=None) -> int:
     ap = argparse.ArgumentParser(prog="python -m bench.agent", description=__doc__.splitlines()[0])
     ap.add_argument("--json", action="store_true")
     ap.add_argument("--startup-runs", type=int, default=3)
+    ap.add_argument("--quick", action="store_true", help="1 repetition, short loops (a smoke test)")
     a = ap.parse_args(argv)
+    global REPS, LOOP_SCALE
+    if a.quick:
+        REPS, LOOP_SCALE = 1, 0.05
     with tempfile.TemporaryDirectory() as d:
         path = Path(d) / "bench8.toml"
         fleet = f"benchagent{os.getpid()}"

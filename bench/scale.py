@@ -112,13 +112,14 @@ def _pct(xs: list[float], q: float) -> float:
     return xs[min(len(xs) - 1, int(q * len(xs)))]
 
 
-def run(n: int, rate_hz: float, duration_s: float, port_offset: int = 20000, log=None) -> dict:
+def run(n: int, rate_hz: float, duration_s: float, port_offset: int = 20000, log=None,
+        error_s: float = ERROR_S) -> dict:
     log = log or (lambda msg: None)
     with tempfile.TemporaryDirectory(prefix="bench-scale-") as d:
         d = Path(d)
         src = d / "gen.toml"
         fleet_name = f"bench{os.getpid()}"
-        write(src, n, rate_hz=rate_hz, duration_s=WINDOW_LEAD_S + duration_s + ERROR_S + 1.0, fleet=fleet_name)
+        write(src, n, rate_hz=rate_hz, duration_s=WINDOW_LEAD_S + duration_s + error_s + 1.0, fleet=fleet_name)
         opts = LaunchOptions(scenario=str(src), out=str(d / "run"), port_offset=port_offset, quiet=True)
         sc, out = prepare(opts)
         plan = FormationPlan(sc)
@@ -156,7 +157,7 @@ def run(n: int, rate_hz: float, duration_s: float, port_offset: int = 20000, log
             st1, _ = fleet.snapshot()
             rss_a = max(rss_mb(p) for p in agents.values())
             rss_s = max(rss_mb(p) for p in sims.values())
-            err = _final_error(fleet, sc, plan, start_t, ERROR_S)
+            err = _final_error(fleet, sc, plan, start_t, error_s)
             log(f"window done; final formation error {err}")
             problems = fleet.problems()
             seq.land(40.0)
@@ -247,10 +248,12 @@ def main(argv=None) -> int:
     ap.add_argument("--rate", type=float, default=100.0, help="control rate, Hz")
     ap.add_argument("--duration", type=float, default=20.0, help="measurement window, s")
     ap.add_argument("--port-offset", type=int, default=20000, help="shifts the MAVLink ports (default 20000)")
+    ap.add_argument("--error-s", type=float, default=ERROR_S, help="formation error sampling after the window, s")
     ap.add_argument("--json", action="store_true")
     a = ap.parse_args(argv)
     res = run(a.vehicles, a.rate, a.duration, a.port_offset,
-              log=None if a.json else (lambda m: print(f"[bench.scale] {m}", file=sys.stderr, flush=True)))
+              log=None if a.json else (lambda m: print(f"[bench.scale] {m}", file=sys.stderr, flush=True)),
+              error_s=a.error_s)
     print(json.dumps(res) if a.json else json.dumps(res, indent=1))
     return 0
 

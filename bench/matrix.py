@@ -1,0 +1,201 @@
+"""The measurement matrix of docs/PERFORMANCE.md, and its tables and figure.
+
+    python -m bench.matrix run --out bench/results/perf.jsonl [--runs 3] [--only scale,inproc,agent]
+    python -m bench.matrix report bench/results/perf.jsonl [--figure docs/figures/perf-scale.png]
+
+`run` repeats every configuration --runs times, interleaved (pass 1 of everything, then pass 2, ...), each
+benchmark as its own `python -m bench.<name> --json` process, appending one JSON line per run: {"bench",
+"args", "result", "load1" (1-min load average before the run), "t"}. A run that fails is recorded with
+"error". `report` prints Markdown tables of per-figure medians over the runs and draws CPU and state age
+against N (matplotlib, Agg).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import statistics
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+SCALE = [(4, 100), (8, 100), (16, 100), (4, 50), (8, 50), (16, 50), (32, 50), (48, 50)]
+SCALE_WINDOW_S = 10.0
+INPROC = [1, 16, 64]
+INPROC_DURATION_S = 10.0
+
+
+def _load1() -> float:
+    return float(Path("/proc/loadavg").read_text().split()[0])
+
+
+def _one(bench: str, args: list[str], timeout: float) -> dict:
+    row = {"bench": bench, "args": args, "load1": _load1(), "t": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime())}
+    try:
+        out = subprocess.run([sys.executable, "-m", f"bench.{bench}", *args, "--json"], capture_output=True,
+                             text=True, timeout=timeout)
+        if out.returncode != 0:
+            row["error"] = (out.stderr.strip().splitlines() or [f"exit {out.returncode}"])[-1]
+        else:
+            row["result"] = json.loads(out.stdout.strip().splitlines()[-1])
+    except subprocess.TimeoutExpired:
+        row["error"] = f"timeout {timeout:g} s"
+    return row
+
+
+def run(out: Path, runs: int, only: set[str]) -> None:
+    out.parent.mkdir(parents=True, exist_ok=True)
+    for k in range(runs):
+        jobs = []
+        if "agent" in only:
+            jobs.append(("agent", ["--startup-runs", "3"], 120.0))
+        if "inproc" in only:
+            jobs += [("inproc", ["--vehicles", str(n), "--duration", str(INPROC_DURATION_S)], 600.0) for n in INPROC]
+        if "scale" in only:
+            jobs += [("scale", ["--vehicles", str(n), "--rate", str(hz), "--duration", str(SCALE_WINDOW_S)], 400.0)
+                     for n, hz in SCALE]
+        for bench, args, timeout in jobs:
+            row = _one(bench, args, timeout)
+            row["pass"] = k + 1
+            with open(out, "a") as f:
+                f.write(json.dumps(row) + "\n")
+            print(f"[pass {k + 1}] {bench} {' '.join(args)}: load {row['load1']:.2f} "
+                  f"{row.get('error') or 'ok'}", file=sys.stderr, flush=True)
+
+
+# ------------------------------------------------------------------------------------------------- report
+
+
+def _med(rows: list[dict], *path):
+    xs = []
+    for r in rows:
+        x = r
+        for p in path:
+            x = None if x is None else x.get(p)
+        if isinstance(x, int | float):
+            xs.append(x)
+    return statistics.median(xs) if xs else None
+
+
+def _fmt(x, nd=1):
+    if x is None:
+        return "-"
+    return f"{x:.{nd}f}"
+
+
+def load_rows(path: Path) -> list[dict]:
+    return [json.loads(line) for line in path.read_text().splitlines() if line.strip()]
+
+
+def report(path: Path, figure: Path | None) -> str:
+    rows = load_rows(path)
+    ok = [r for r in rows if "result" in r]
+    lines = []
+    scale = {}
+    for r in ok:
+        if r["bench"] == "scale":
+            res = r["result"]
+            scale.setdefault((res["vehicles"], res["rate_hz"]), []).append(res)
+    lines.append("| N | rate Hz | runs | achieved min / p50 Hz | misses % | state age p50 / p99 / max ms | "
+                 "e2e p50 / p99 ms | CPU agent / sim / total % | RSS agent / sim MB | Zenoh one-way p50 / p99 us "
+                 "| age p50 / Zenoh p50 | formation error m |")
+    lines.append("|---|---|---|---|---|---|---|---|---|---|---|---|")
+    for (n, hz), rs in sorted(scale.items(), key=lambda kv: (-kv[0][1], kv[0][0])):
+        age50, z50 = _med(rs, "state_age_ms", "p50"), _med(rs, "zenoh_baseline_us", "one_way_p50")
+        ratio = None if not (age50 and z50) else age50 * 1e3 / z50
+        miss = _med(rs, "deadline_miss_fraction")
+        lines.append(
+            f"| {n} | {hz:g} | {len(rs)} | {_fmt(_med(rs, 'achieved_rate_hz', 'min'), 2)} / "
+            f"{_fmt(_med(rs, 'achieved_rate_hz', 'p50'), 2)} | {_fmt(None if miss is None else 100 * miss, 3)} | "
+            f"{_fmt(age50, 2)} / {_fmt(_med(rs, 'state_age_ms', 'p99'), 2)} / "
+            f"{_fmt(_med(rs, 'state_age_ms', 'max'))} | "
+            f"{_fmt(_med(rs, 'e2e_latency_ms', 'p50'), 2)} / {_fmt(_med(rs, 'e2e_latency_ms', 'p99'), 2)} | "
+            f"{_fmt(_med(rs, 'cpu_percent', 'agent_mean'), 2)} / {_fmt(_med(rs, 'cpu_percent', 'sim_mean'), 2)} / "
+            f"{_fmt(_med(rs, 'cpu_percent', 'total'))} | {_fmt(_med(rs, 'rss_mb', 'agent_max'))} / "
+            f"{_fmt(_med(rs, 'rss_mb', 'sim_max'))} | {_fmt(z50, 0)} / "
+            f"{_fmt(_med(rs, 'zenoh_baseline_us', 'one_way_p99'), 0)}"
+            f" | {_fmt(ratio, 1)}x | {_fmt(_med(rs, 'formation_error_final_m'), 3)} |")
+    inproc = {}
+    for r in ok:
+        if r["bench"] == "inproc":
+            inproc.setdefault(r["result"]["vehicles"], []).append(r["result"])
+    lines += ["", "| N | runs | kernel | sim s | wall s | realtime factor |", "|---|---|---|---|---|---|"]
+    for n, rs in sorted(inproc.items()):
+        lines.append(f"| {n} | {len(rs)} | {rs[0].get('kernel', '-')} | {_fmt(_med(rs, 'sim_seconds'))} | "
+                     f"{_fmt(_med(rs, 'wall_seconds'), 2)} | {_fmt(_med(rs, 'realtime_factor'), 2)}x |")
+    agent = [r["result"] for r in ok if r["bench"] == "agent"]
+    if agent:
+        lines += ["", "| figure | median |", "|---|---|"]
+        for k in ("control_law_us", "state_encode_us", "state_decode_us", "setpoint_encode_us",
+                  "startup_to_first_mavlink_s", "startup_to_first_setpoint_s"):
+            lines.append(f"| {k} | {_fmt(_med(agent, k), 2)} |")
+    errors = [r for r in rows if "error" in r]
+    loads = [r["load1"] for r in rows]
+    lines += ["", f"runs: {len(rows)} ({len(errors)} failed); 1-min load before a run: median "
+              f"{statistics.median(loads):.2f}, max {max(loads):.2f}; from {rows[0]['t']} to {rows[-1]['t']}"]
+    for r in errors:
+        lines.append(f"- failed: {r['bench']} {' '.join(r['args'])}: {r['error']}")
+    if figure is not None and scale:
+        _figure(scale, figure)
+    return "\n".join(lines)
+
+
+def _figure(scale: dict, path: Path) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, (ax1, ax2) = plt.subplots(1, 2, figsize=(10, 4))
+    for hz, marker in ((100.0, "o"), (50.0, "s")):
+        ns = sorted(n for (n, h) in scale if h == hz)
+        if not ns:
+            continue
+        rs = [scale[(n, hz)] for n in ns]
+        ax1.plot(ns, [_med(r, "cpu_percent", "total") for r in rs], marker=marker, label=f"total, {hz:g} Hz")
+        ax1.plot(ns, [_med(r, "cpu_percent", "agent_mean") * n for n, r in zip(ns, rs, strict=True)],
+                 marker=marker, ls="--", label=f"agents, {hz:g} Hz")
+        ax1.plot(ns, [_med(r, "cpu_percent", "sim_mean") * n for n, r in zip(ns, rs, strict=True)],
+                 marker=marker, ls=":", label=f"sims, {hz:g} Hz")
+        ax2.plot(ns, [_med(r, "state_age_ms", "p50") for r in rs], marker=marker, label=f"age p50, {hz:g} Hz")
+        ax2.plot(ns, [_med(r, "state_age_ms", "p99") for r in rs], marker=marker, ls="--", label=f"age p99, {hz:g} Hz")
+        ax2.plot(ns, [(_med(r, "zenoh_baseline_us", "one_way_p50") or 0) / 1e3 for r in rs], marker=marker, ls=":",
+                 label=f"bare Zenoh p50, {hz:g} Hz")
+    ax1.axhline(200, color="grey", lw=0.8)
+    ax1.set_xlabel("vehicles N (N agents + N sims)")
+    ax1.set_ylabel("CPU, % of one core (2 cores = 200 %)")
+    ax1.set_title("CPU over the formation window")
+    ax1.legend(fontsize=7)
+    ax2.set_yscale("log")
+    ax2.set_xlabel("vehicles N")
+    ax2.set_ylabel("ms")
+    ax2.set_title("state age (receive - sender's t)")
+    ax2.legend(fontsize=7)
+    fig.tight_layout()
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path, dpi=110)
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(prog="python -m bench.matrix", description=__doc__.splitlines()[0])
+    sub = ap.add_subparsers(dest="cmd", required=True)
+    r = sub.add_parser("run")
+    r.add_argument("--out", type=Path, required=True)
+    r.add_argument("--runs", type=int, default=3)
+    r.add_argument("--only", default="agent,inproc,scale")
+    p = sub.add_parser("report")
+    p.add_argument("file", type=Path)
+    p.add_argument("--figure", type=Path)
+    a = ap.parse_args(argv)
+    if a.cmd == "run":
+        run(a.out, a.runs, set(a.only.split(",")))
+    else:
+        print(report(a.file, a.figure))
+    return 0
+
+
+if __name__ == "__main__":
+    os.environ.setdefault("PYTHONUNBUFFERED", "1")
+    sys.exit(main())

@@ -1,0 +1,46 @@
+"""The benchmarks run and print their JSON shape: tiny sizes, no timed assertions (figures: docs/PERFORMANCE.md)."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+
+import pytest
+
+ROOT = __import__("pathlib").Path(__file__).resolve().parents[1]
+
+
+def _run(*args: str, timeout: float = 60.0) -> dict:
+    out = subprocess.run([sys.executable, "-m", *args, "--json"], cwd=ROOT, capture_output=True, text=True,
+                         timeout=timeout)
+    assert out.returncode == 0, out.stderr[-2000:]
+    return json.loads(out.stdout.strip().splitlines()[-1])
+
+
+def test_inproc_shape():
+    r = _run("bench.inproc", "--vehicles", "2", "--duration", "1", "--no-numba")
+    assert set(r) >= {"vehicles", "sim_seconds", "wall_seconds", "realtime_factor", "kernel"}
+    assert r["vehicles"] == 2 and r["kernel"] == "python" and r["sim_seconds"] > 1.0
+
+
+def test_agent_shape():
+    r = _run("bench.agent", "--startup-runs", "1", "--quick")
+    for k in ("control_law_us", "state_encode_us", "state_decode_us", "setpoint_encode_us",
+              "startup_to_first_setpoint_s"):
+        assert isinstance(r[k], float) and r[k] > 0, k
+
+
+@pytest.mark.parametrize("n", [2])
+def test_scale_shape(n):
+    r = _run("bench.scale", "--vehicles", str(n), "--rate", "50", "--duration", "1", "--error-s", "0.5",
+             timeout=90.0)
+    assert set(r) == {"vehicles", "rate_hz", "duration_s", "achieved_rate_hz", "deadline_miss_fraction",
+                      "state_age_ms", "e2e_latency_ms", "cpu_percent", "rss_mb", "zenoh_baseline_us",
+                      "formation_error_final_m"}
+    assert set(r["achieved_rate_hz"]) == {"min", "p50"} and set(r["state_age_ms"]) == {"p50", "p99", "max"}
+    assert set(r["e2e_latency_ms"]) == {"p50", "p99"}
+    assert set(r["cpu_percent"]) == {"agent_mean", "sim_mean", "total"}
+    assert set(r["rss_mb"]) == {"agent_max", "sim_max"}
+    assert set(r["zenoh_baseline_us"]) == {"one_way_p50", "one_way_p99"}
+    assert r["vehicles"] == n and r["achieved_rate_hz"]["min"] > 0

@@ -1,6 +1,6 @@
 """Multi-host deployment in Linux network namespaces: 4 vehicle namespaces (agent + formation-sim each), a
-router namespace and an operator (ground) namespace on a private bridge, 10.88.0.0/24 existing only inside
-them. Two topologies fly the same formation:
+router namespace and an operator (ground) namespace on issue 7's lab switch (tests/netns.py), 10.88.0.0/24
+existing only inside them. Two topologies fly the same formation:
 
 - infrastructure: every agent and the operator are Zenoh *clients* of `formation router` in its own
   namespace; the router is killed for 3 s and restarted -> the clients redial, the followers (degraded to
@@ -109,7 +109,7 @@ class DeployLab(NetLab):
     def router_endpoint(self) -> str:
         return f"tcp/{self.addr(self.ROUTER)}:7447"
 
-    def zenoh_file(self, member, path: Path, peers) -> Path:
+    def zenoh_file(self, member, path: Path, role: str = "") -> Path:
         tx = {"lease": LEASE_MS, "keep_alive": 4}
         if self.topology == "client":
             cfg = {"mode": "client", "listen": {"endpoints": []},

@@ -62,6 +62,8 @@ def vehicle_rules(fleet: str, vid: int, parents: Iterable[int]) -> list[dict]:
     parent_alive = [f"formation/{fleet}/vehicle/{p}/alive" for p in parents]
     cmd = f"formation/{fleet}/cmd"
     lastcmd_all = f"formation/{fleet}/vehicle/*/lastcmd"
+    parent_clock = [f"formation/{fleet}/vehicle/{q}/clock" for q in parents]
+    own_clock = f"formation/{fleet}/vehicle/{vid}/clock"
     p = f"v{vid}"
     rules = [
         _rule(f"{p}-put", "ingress", ["put"], [own]),
@@ -72,7 +74,12 @@ def vehicle_rules(fleet: str, vid: int, parents: Iterable[int]) -> list[dict]:
         _rule(f"{p}-replies", "egress", ["reply"], [lastcmd_all]),
         # a late joiner's query arrives with its own key expression (vehicle/*/lastcmd), not this vehicle's
         _rule(f"{p}-queries", "egress", ["query"], [lastcmd_all]),
+        # clock-offset pings (agent/timesync): its children ping its clock queryable, it pings its parents'
+        _rule(f"{p}-clock-pinged", "egress", ["query"], [own_clock]),
     ]
+    if parent_clock:
+        rules += [_rule(f"{p}-clock-ping", "ingress", ["query"], parent_clock),
+                  _rule(f"{p}-clock-pong", "egress", ["reply"], parent_clock)]
     if parent_alive:
         rules += [_rule(f"{p}-live-sub", "ingress", ["declare_liveliness_subscriber", "liveliness_query"],
                         parent_alive),

@@ -68,6 +68,12 @@ def test_secure_launch_flies_over_mtls_through_the_fleet_router(tmp_path):
         assert r.returncode == 0, r.stderr
         rep = json.loads((out / "report.json").read_text())
         assert rep["formation_error_m"]["final"] < 0.10 and rep["comms"]["rejected"] == 0
+        from launcher.rundata import load_run
+
+        run = load_run(out)  # the clock-offset pings pass the access control: offsets are measured
+        offsets = [st["clock"]["offset_ms"].get(str(p)) for vid, p in ((2, 1), (3, 2)) for _, st in run.statuses[vid]
+                   if st.get("phase") == "FORMATION"]
+        assert offsets and all(o is not None and abs(o) < 20.0 for o in offsets), offsets[:5]
         configs = sorted(p.name for p in (out / "zenoh").iterdir())
         assert configs == ["agent-1.json5", "agent-2.json5", "agent-3.json5", "operator.json5", "recorder.json5",
                            "router.json5"]

@@ -31,12 +31,15 @@ from pathlib import Path
 
 from agent.formation import FormationPlan
 from bench.scenario_gen import write
-from launcher.launch import AGENT_PORT_BASE, SIM_PORT_BASE, LaunchOptions, MultiProcessFleet, prepare
+from launcher.launch import AGENT_PORT_BASE, LaunchOptions, MultiProcessFleet, prepare
 from launcher.metrics import edge_errors_now
 from launcher.sequence import Sequencer
 from launcher.supervise import Supervisor
 
 WINDOW_LEAD_S = 0.5
+# The launcher's PX4-style ports (agents 14540 + n, sims 14580 + n) collide beyond 40 vehicles: here the sims
+# bind 1000 above the agents instead.
+SIM_PORT_SHIFT = 1000
 ERROR_S = 2.0
 CLK_TCK = os.sysconf("SC_CLK_TCK")
 
@@ -71,7 +74,7 @@ class BenchFleet(MultiProcessFleet):
             n = v.id - 1
             self.children_by_role["sim"].append(self.sup.spawn(
                 f"sim-{v.id}", [py, "-m", "sim.main", "--scenario", scen, "--id", str(v.id),
-                                "--bind", f"127.0.0.1:{SIM_PORT_BASE + n + off}",
+                                "--bind", f"127.0.0.1:{AGENT_PORT_BASE + SIM_PORT_SHIFT + n + off}",
                                 "--remote", f"127.0.0.1:{AGENT_PORT_BASE + n + off}"] + clock_args, env))
             argv = [py, "-m", "agent.main", "--scenario", scen, "--id", str(v.id), "--mavlink",
                     f"udpin:127.0.0.1:{AGENT_PORT_BASE + n + off}"] + clock_args
@@ -120,6 +123,11 @@ def run(n: int, rate_hz: float, duration_s: float, port_offset: int = 20000, log
         src = d / "gen.toml"
         fleet_name = f"bench{os.getpid()}"
         write(src, n, rate_hz=rate_hz, duration_s=WINDOW_LEAD_S + duration_s + error_s + 1.0, fleet=fleet_name)
+        # Every process here reads the same host clock: the agents' clock-offset check (NTP-style pings) can only
+        # see load-induced asymmetric delays, which reach 20-30 ms at 32+ vehicles on 2 cores; do not let them
+        # refuse the start.
+        with open(src, "a") as f:
+            f.write("\n[comms]\nmax_clock_offset_ms = 1000.0\n")
         opts = LaunchOptions(scenario=str(src), out=str(d / "run"), port_offset=port_offset, quiet=True)
         sc, out = prepare(opts)
         plan = FormationPlan(sc)

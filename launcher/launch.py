@@ -24,6 +24,15 @@ from launcher.supervise import Supervisor, tail
 
 AGENT_PORT_BASE = 14540  # PX4 SITL convention: the offboard client of instance n listens on 14540 + n
 SIM_PORT_BASE = 14580  # ... and PX4 instance n binds 14580 + n
+MAX_ID = 250
+
+
+def mavlink_ports(vid: int, max_vid: int, offset: int = 0) -> tuple[int, int]:
+    """(agent port, sim port) of vehicle vid: PX4 SITL's 14540 + n / 14580 + n (n = vid - 1) while every id is
+    <= 40; beyond that the two ranges would overlap, so the sims move above every possible agent port."""
+    n = vid - 1
+    sim_base = SIM_PORT_BASE if max_vid <= 40 else AGENT_PORT_BASE + MAX_ID
+    return AGENT_PORT_BASE + n + offset, sim_base + n + offset
 
 
 @dataclass(frozen=True)
@@ -140,15 +149,15 @@ class MultiProcessFleet:
             "recorder", [py, "-m", "launcher.recorder", "--fleet", self.sc.fleet, "--out",
                          str(self.out / "log.mcap"), "--scenario", scen] + clock_args
             + self._zenoh_args("recorder"), env))
-        off = self.opts.port_offset
+        max_vid = max(self.sc.ids)
         for v in self.sc.vehicles:
-            n = v.id - 1
+            agent_port, sim_port = mavlink_ports(v.id, max_vid, self.opts.port_offset)
             if v.role != "virtual":
                 self.children_by_role["sim"].append(self.sup.spawn(
                     f"sim-{v.id}", [py, "-m", "sim.main", "--scenario", scen, "--id", str(v.id),
-                                    "--bind", f"127.0.0.1:{SIM_PORT_BASE + n + off}",
-                                    "--remote", f"127.0.0.1:{AGENT_PORT_BASE + n + off}"] + clock_args, env))
-            mav = v.mavlink or f"udpin:127.0.0.1:{AGENT_PORT_BASE + n + off}"
+                                    "--bind", f"127.0.0.1:{sim_port}", "--remote", f"127.0.0.1:{agent_port}"]
+                    + clock_args, env))
+            mav = v.mavlink or f"udpin:127.0.0.1:{agent_port}"
             argv = [py, "-m", "agent.main", "--scenario", scen, "--id", str(v.id)] + clock_args
             argv += self._zenoh_args("agent", v.id)
             if v.role != "virtual":

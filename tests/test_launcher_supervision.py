@@ -75,3 +75,13 @@ def test_ctrl_c_lands_the_fleet_first_then_stops(tmp_path):
     finally:
         p.kill()
         kill_all(marker)
+
+
+def test_mavlink_ports_follow_px4_and_never_collide():
+    from launcher.launch import mavlink_ports
+
+    assert mavlink_ports(1, 5) == (14540, 14580) and mavlink_ports(5, 5) == (14544, 14584)  # PX4 SITL
+    for max_vid in (5, 40, 41, 64, 250):
+        agents = {mavlink_ports(v, max_vid)[0] for v in range(1, max_vid + 1)}
+        sims = {mavlink_ports(v, max_vid)[1] for v in range(1, max_vid + 1)}
+        assert len(agents) == len(sims) == max_vid and not agents & sims

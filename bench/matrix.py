@@ -45,7 +45,7 @@ def _one(bench: str, args: list[str], timeout: float) -> dict:
     return row
 
 
-def run(out: Path, runs: int, only: set[str]) -> None:
+def run(out: Path, runs: int, only: set[str], max_n: int = 10**6) -> None:
     out.parent.mkdir(parents=True, exist_ok=True)
     for k in range(runs):
         jobs = []
@@ -55,7 +55,7 @@ def run(out: Path, runs: int, only: set[str]) -> None:
             jobs += [("inproc", ["--vehicles", str(n), "--duration", str(INPROC_DURATION_S)], 600.0) for n in INPROC]
         if "scale" in only:
             jobs += [("scale", ["--vehicles", str(n), "--rate", str(hz), "--duration", str(SCALE_WINDOW_S)], 400.0)
-                     for n, hz in SCALE]
+                     for n, hz in SCALE if n <= max_n]
         for bench, args, timeout in jobs:
             row = _one(bench, args, timeout)
             row["pass"] = k + 1
@@ -149,20 +149,23 @@ def _figure(scale: dict, path: Path) -> None:
     import matplotlib.pyplot as plt
 
     fig, (ax1, ax2) = plt.subplots(1, 2, figsize=(10, 4))
-    for hz, marker in ((100.0, "o"), (50.0, "s")):
+    for hz, marker, color in ((100.0, "o", "tab:blue"), (50.0, "s", "tab:red")):
         ns = sorted(n for (n, h) in scale if h == hz)
         if not ns:
             continue
         rs = [scale[(n, hz)] for n in ns]
-        ax1.plot(ns, [_med(r, "cpu_percent", "total") for r in rs], marker=marker, label=f"total, {hz:g} Hz")
+        ax1.plot(ns, [_med(r, "cpu_percent", "total") for r in rs], marker=marker, color=color,
+                 label=f"total, {hz:g} Hz")
         ax1.plot(ns, [_med(r, "cpu_percent", "agent_mean") * n for n, r in zip(ns, rs, strict=True)],
-                 marker=marker, ls="--", label=f"agents, {hz:g} Hz")
+                 marker=marker, color=color, ls="--", label=f"agents, {hz:g} Hz")
         ax1.plot(ns, [_med(r, "cpu_percent", "sim_mean") * n for n, r in zip(ns, rs, strict=True)],
-                 marker=marker, ls=":", label=f"sims, {hz:g} Hz")
-        ax2.plot(ns, [_med(r, "state_age_ms", "p50") for r in rs], marker=marker, label=f"age p50, {hz:g} Hz")
-        ax2.plot(ns, [_med(r, "state_age_ms", "p99") for r in rs], marker=marker, ls="--", label=f"age p99, {hz:g} Hz")
-        ax2.plot(ns, [(_med(r, "zenoh_baseline_us", "one_way_p50") or 0) / 1e3 for r in rs], marker=marker, ls=":",
-                 label=f"bare Zenoh p50, {hz:g} Hz")
+                 marker=marker, color=color, ls=":", label=f"sims, {hz:g} Hz")
+        ax2.plot(ns, [_med(r, "state_age_ms", "p50") for r in rs], marker=marker, color=color,
+                 label=f"age p50, {hz:g} Hz")
+        ax2.plot(ns, [_med(r, "state_age_ms", "p99") for r in rs], marker=marker, color=color, ls="--",
+                 label=f"age p99, {hz:g} Hz")
+        ax2.plot(ns, [(_med(r, "zenoh_baseline_us", "one_way_p50") or 0) / 1e3 for r in rs], marker=marker, color=color,
+                 ls=":", label=f"bare Zenoh p50, {hz:g} Hz")
     ax1.axhline(200, color="grey", lw=0.8)
     ax1.set_xlabel("vehicles N (N agents + N sims)")
     ax1.set_ylabel("CPU, % of one core (2 cores = 200 %)")
@@ -185,12 +188,13 @@ def main(argv=None) -> int:
     r.add_argument("--out", type=Path, required=True)
     r.add_argument("--runs", type=int, default=3)
     r.add_argument("--only", default="agent,inproc,scale")
+    r.add_argument("--max-n", type=int, default=10**6, help="skip scale configurations above N vehicles")
     p = sub.add_parser("report")
     p.add_argument("file", type=Path)
     p.add_argument("--figure", type=Path)
     a = ap.parse_args(argv)
     if a.cmd == "run":
-        run(a.out, a.runs, set(a.only.split(",")))
+        run(a.out, a.runs, set(a.only.split(",")), a.max_n)
     else:
         print(report(a.file, a.figure))
     return 0

@@ -209,6 +209,8 @@ def run(n: int, rate_hz: float, duration_s: float, port_offset: int = 20000, log
                                   "one_way_p99": round(_pct(zlat, 0.99), 1) if zlat else None},
             "formation_error_final_m": None if err is None else round(err, 4),
         }
+        log("cpu % per agent: " + ", ".join(f"{name.split('-')[1]}: {cpu[pid]:.2f}" for name, pid in agents.items()))
+        log("cpu % per sim: " + ", ".join(f"{name.split('-')[1]}: {cpu[pid]:.2f}" for name, pid in sims.items()))
         if len(rates) < n or problems:
             log(f"warning: statuses of {len(rates)}/{n} agents; problems: {problems}")
         return res

@@ -115,7 +115,7 @@ def _pct(xs: list[float], q: float) -> float:
     return xs[min(len(xs) - 1, int(q * len(xs)))]
 
 
-def run(n: int, rate_hz: float, duration_s: float, port_offset: int = 20000, log=None,
+def run(n: int, rate_hz: float, duration_s: float, port_offset: int = 5000, log=None,
         error_s: float = ERROR_S) -> dict:
     log = log or (lambda msg: None)
     with tempfile.TemporaryDirectory(prefix="bench-scale-") as d:
@@ -257,7 +257,8 @@ def main(argv=None) -> int:
     ap.add_argument("--vehicles", type=int, default=16)
     ap.add_argument("--rate", type=float, default=100.0, help="control rate, Hz")
     ap.add_argument("--duration", type=float, default=20.0, help="measurement window, s")
-    ap.add_argument("--port-offset", type=int, default=20000, help="shifts the MAVLink ports (default 20000)")
+    ap.add_argument("--port-offset", type=int, default=5000,
+                    help="shifts the MAVLink ports (default 5000: below the ephemeral range 32768+)")
     ap.add_argument("--error-s", type=float, default=ERROR_S, help="formation error sampling after the window, s")
     ap.add_argument("--json", action="store_true")
     a = ap.parse_args(argv)

@@ -8,7 +8,13 @@ start-up and drags in numpy.
 
 from __future__ import annotations
 
+import struct
+
 from pymavlink.dialects.v20 import common as mavlink
+
+_MCRF4XX = getattr(mavlink, "mcrf4xx", None)  # pymavlink's C CRC (fastcrc), None without it
+_HEADER = struct.Struct("<BBBBBBBHB")
+_CRC = struct.Struct("<H")
 
 # Default stream rates (Hz) on the offboard link; LOCAL_POSITION_NED and ATTITUDE_QUATERNION follow
 # [sim].telemetry_rate_hz. Every message id here can also be set with SET_MESSAGE_INTERVAL.
@@ -45,6 +51,25 @@ class Link:
         buf = msg.pack(mav)
         mav.seq = (mav.seq + 1) & 0xFF
         self.transport.send(buf)
+        self.sent += 1
+
+    @property
+    def fast(self) -> bool:
+        """True when `send_payload` may frame messages itself (C CRC available, no MAVLink 2 signing)."""
+        return _MCRF4XX is not None and not self.mav.signing.sign_outgoing
+
+    def send_payload(self, msg_id: int, crc_extra: int, payload: bytes) -> None:
+        """Frame and send one MAVLink 2 message from its packed payload, byte for byte as pymavlink's pack
+        (trailing zeros stripped, CRC with crc_extra, this link's sequence number) without building a message
+        object: the telemetry hot path (LOCAL_POSITION_NED, ATTITUDE_QUATERNION at the control rate)."""
+        mav = self.mav
+        payload = payload.rstrip(b"\0") or payload[:1]
+        header = _HEADER.pack(253, len(payload), 0, 0, mav.seq, mav.srcSystem, mav.srcComponent, msg_id & 0xFFFF,
+                              msg_id >> 16)
+        body = header + payload
+        crc = _MCRF4XX(bytes((crc_extra,)), _MCRF4XX(body[1:], 0xFFFF))
+        mav.seq = (mav.seq + 1) & 0xFF
+        self.transport.send(body + _CRC.pack(crc))
         self.sent += 1
 
     def receive(self) -> list:

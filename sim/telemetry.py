@@ -30,6 +30,8 @@ _CAPABILITIES = (
     | mavlink.MAV_PROTOCOL_CAPABILITY_SET_POSITION_TARGET_LOCAL_NED | mavlink.MAV_PROTOCOL_CAPABILITY_MAVLINK2
 )
 PX4_VERSION = (1 << 24) | (15 << 16) | (0 << 8) | 255  # v1.15.0, FIRMWARE_VERSION_TYPE_OFFICIAL
+_LPN = mavlink.MAVLink_local_position_ned_message
+_AQ = mavlink.MAVLink_attitude_quaternion_message
 _AUTO_FLAGS = (mavlink.MAV_MODE_FLAG_AUTO_ENABLED | mavlink.MAV_MODE_FLAG_GUIDED_ENABLED
                | mavlink.MAV_MODE_FLAG_STABILIZE_ENABLED)
 
@@ -48,6 +50,11 @@ class Telemetry:
             mavlink.MAVLINK_MSG_ID_HOME_POSITION: self.home_position,
             mavlink.MAVLINK_MSG_ID_AUTOPILOT_VERSION: self.autopilot_version,
         }
+        # Hot streams framed without pymavlink message objects (Link.send_payload), same bytes.
+        self.payloads = {
+            mavlink.MAVLINK_MSG_ID_LOCAL_POSITION_NED: self.local_position_ned_payload,
+            mavlink.MAVLINK_MSG_ID_ATTITUDE_QUATERNION: self.attitude_quaternion_payload,
+        }
         from sim.handlers import Handlers
         self.handlers = Handlers(ap, self)
 
@@ -55,9 +62,14 @@ class Telemetry:
         self.handlers.handle(link, msg)
 
     def tick(self, t_s: float) -> None:
+        payloads = self.payloads
         for link in self.ap.links:
+            fast = link.fast
             for mid in link.due(t_s):
-                link.send(self.builders[mid](link.mav))
+                if fast and mid in payloads:
+                    link.send_payload(mid, *payloads[mid]())
+                else:
+                    link.send(self.builders[mid](link.mav))
 
     def flush_statustext(self) -> None:
         msgs = self.ap.commander.messages
@@ -92,6 +104,16 @@ class Telemetry:
         x, y, z = self.ap.local_position()
         p = self.ap.plant
         return mav.local_position_ned_encode(self.boot_ms(), x, y, z, p.vn, p.ve, p.vd)
+
+    def local_position_ned_payload(self):
+        x, y, z = self.ap.local_position()
+        p = self.ap.plant
+        return _LPN.crc_extra, _LPN.unpacker.pack(self.boot_ms(), x, y, z, p.vn, p.ve, p.vd)
+
+    def attitude_quaternion_payload(self):
+        p = self.ap.plant
+        return _AQ.crc_extra, _AQ.unpacker.pack(self.boot_ms(), p.qw, p.qx, p.qy, p.qz, p.wx, p.wy, p.wz,
+                                                0.0, 0.0, 0.0, 0.0)
 
     def attitude_quaternion(self, mav):
         p = self.ap.plant

@@ -145,6 +145,14 @@ class OffsetEstimator:
         b = self._best(now)
         return None if b is None else b[2]
 
+    def certain_offset(self, now: float) -> float | None:
+        """The least |offset| consistent with the best exchange: max(0, |offset| - rtt / 2), s.
+
+        The NTP error bound makes this a lower bound on the true |offset|, so a check against it never
+        refuses because of a slow, lopsided exchange (a loaded machine) rather than a real clock error."""
+        b = self._best(now)
+        return None if b is None else max(0.0, abs(b[1]) - 0.5 * b[2])
+
     @property
     def count(self) -> int:
         return len(self._samples)

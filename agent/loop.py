@@ -283,8 +283,9 @@ class Agent:
         the pings: an old agent, an access-control policy without the clock key) does not block: its state
         timestamps are then trusted as they are, exactly as before clock checks existed."""
         bound_ms = self.sc.comms.max_clock_offset_ms
-        bad = [(p, 1e3 * off) for p, off in self.clock_offsets(now).items()
-               if off is not None and abs(1e3 * off) > bound_ms]
+        # Judged on the NTP lower bound |offset| - rtt/2: a lopsided exchange on a loaded host is no evidence.
+        bad = [(p, 1e3 * est.offset(now)) for p, est in self.clock_est.items()
+               if est.certain_offset(now) is not None and 1e3 * est.certain_offset(now) > bound_ms]
         if not bad:
             return None
         worst = max(bad, key=lambda x: abs(x[1]))

@@ -41,7 +41,7 @@ Status, key `formation/<fleet>/vehicle/<id>/status`, ~2 Hz and at once after eac
   `clock.offset_ms` is each parent's run clock minus this agent's (NTP-style ping of the parent's
   `.../vehicle/<id>/clock` queryable, minimum-rtt of the last 8; None = not measured in the last 10 s);
   a `start` is acked "ignored: clock offset to vehicle J is ... ms, beyond comms.max_clock_offset_ms ..."
-  while any measured |offset| exceeds `bound_ms` (comms.max_clock_offset_ms, default 20).
+  while any |offset| - rtt/2 (the NTP lower bound) exceeds `bound_ms` (comms.max_clock_offset_ms, default 20).
 """
 
 from __future__ import annotations

@@ -72,6 +72,16 @@ def test_offset_estimator_keeps_the_fastest_exchange_and_forgets_old_ones():
     assert est.count == 4 and est.offset(16.0) == pytest.approx(0.5, abs=1e-9)
 
 
+def test_certain_offset_discounts_half_the_round_trip():
+    est = OffsetEstimator()
+    est.add(10.0, 10.1, 10.06)  # offset +70 ms measured over a 60 ms round trip: at least 40 ms
+    assert est.certain_offset(10.1) == pytest.approx(0.040)
+    loaded = OffsetEstimator()
+    loaded.add(10.0, 10.035, 10.05)  # +10 ms offset estimate... from a lopsided 50 ms exchange
+    loaded.add(18.0, 18.055, 18.08)  # +15 ms over 80 ms: the fastest (50 ms) one is kept
+    assert loaded.offset(19.0) == pytest.approx(0.010) and loaded.certain_offset(19.0) == 0.0
+
+
 def test_offset_estimator_ignores_nonsense():
     est = OffsetEstimator()
     est.add(1.0, 5.0, 0.5)  # reply before the request

@@ -23,31 +23,18 @@ SHORT = ROOT / "tests" / "scenarios" / "short-triangle.toml"
 
 def test_garbage_udp_flood_at_a_hovering_sim(tmp_path):
     from sim.testing import Client
+    from sim.transport import UdpTransport
 
     scen = tmp_path / "s.toml"
     scen.write_text(SHORT.read_text())
     client_port, sim_port = free_udp_port(), free_udp_port()
-    sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
-    sock.bind(("127.0.0.1", client_port))
+    link = UdpTransport(("127.0.0.1", client_port), ("127.0.0.1", sim_port))  # the sim's own UDP transport
     flood = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
     proc = subprocess.Popen([sys.executable, "-m", "sim.main", "--scenario", str(scen), "--id", "2",
                              "--bind", f"127.0.0.1:{sim_port}", "--remote", f"127.0.0.1:{client_port}"],
                             stderr=subprocess.DEVNULL)
 
-    class _T:
-        def send(self, data):
-            sock.sendto(data, ("127.0.0.1", sim_port))
-
-        def recv(self):
-            out = []
-            sock.setblocking(False)
-            while True:
-                try:
-                    out.append(sock.recv(65535))
-                except BlockingIOError:
-                    return out
-
-    c = Client(_T(), 2)
+    c = Client(link, 2)
     try:
         deadline = time.monotonic() + 10.0
         while not c.of_type("HEARTBEAT") and time.monotonic() < deadline:
@@ -113,7 +100,7 @@ def test_garbage_udp_flood_at_a_hovering_sim(tmp_path):
     finally:
         proc.terminate()
         proc.wait(timeout=5.0)
-        sock.close()
+        link.close()
         flood.close()
 
 

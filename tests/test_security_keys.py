@@ -13,36 +13,7 @@ import pytest
 from launcher import keys, secure
 
 ROOT = Path(__file__).resolve().parents[1]
-SCENARIO_TOML = """
-name = "secure-triangle"
-fleet = "test"
-duration = 10.0
-takeoff_altitude = 1.0
-[control]
-k = 1.4
-gamma = 1.2
-zeta = 0.15
-[[vehicles]]
-id = 1
-role = "virtual"
-[[vehicles]]
-id = 2
-slot = [0.5, 0.5, 1.0]
-start = [1.0, 0.0, 0.0]
-[[vehicles]]
-id = 3
-slot = [-0.5, 0.5, 1.0]
-start = [-0.8, 0.2, 0.0]
-[[edges]]
-from = 1
-to = 2
-[[edges]]
-from = 2
-to = 3
-[[edges]]
-from = 1
-to = 3
-"""  # our own copy (fleet "test": 1 virtual, edges 1->2, 2->3, 1->3), independent of shared test scenarios
+SCENARIO_TOML = (ROOT / "tests" / "scenarios" / "secure-triangle.toml").read_text()
 
 
 def formation(*args: str, umask: int | None = None) -> subprocess.CompletedProcess:

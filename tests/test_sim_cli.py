@@ -129,30 +129,17 @@ def test_mpc_thr_hover_follows_the_scenario_hover_thrust():
 def test_process_failsafe_fires_1_0_to_1_5_s_after_the_last_setpoint(tmp_path: Path):
     """The same rule as the lockstep test, through UDP on the wall clock."""
     from sim.testing import Client, level_q
+    from sim.transport import UdpTransport
 
     scen = tmp_path / "s.toml"
     scen.write_text(GOOD)
     client_port, sim_port = free_udp_port(), free_udp_port()
-    sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
-    sock.bind(("127.0.0.1", client_port))
+    link = UdpTransport(("127.0.0.1", client_port), ("127.0.0.1", sim_port))  # the sim's own UDP transport
     proc = subprocess.Popen([sys.executable, "-m", "sim.main", "--scenario", str(scen), "--id", "2",
                              "--bind", f"127.0.0.1:{sim_port}", "--remote", f"127.0.0.1:{client_port}"],
                             stderr=subprocess.DEVNULL)
 
-    class _T:
-        def send(self, data):
-            sock.sendto(data, ("127.0.0.1", sim_port))
-
-        def recv(self):
-            out = []
-            sock.setblocking(False)
-            while True:
-                try:
-                    out.append(sock.recv(65535))
-                except BlockingIOError:
-                    return out
-
-    c = Client(_T(), 2)
+    c = Client(link, 2)
     try:
         deadline = time.monotonic() + 10.0
         while not c.of_type("HEARTBEAT") and time.monotonic() < deadline:
@@ -178,4 +165,4 @@ def test_process_failsafe_fires_1_0_to_1_5_s_after_the_last_setpoint(tmp_path: P
     finally:
         proc.terminate()
         proc.wait(timeout=5.0)
-        sock.close()
+        link.close()

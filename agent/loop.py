@@ -482,7 +482,10 @@ class Agent:
         if link.p_world is None or link.t_pos is None or now - link.t_pos > self.nb.lost_after_s:
             return  # nothing trustworthy to tell the children
         acc = self.last_command.accel if (self.last_command is not None and self.phase == Phase.FORMATION) else None
-        self.bus.publish_state(self.encoder.encode(now, link.p_world, link.v_world, acc, str(self.phase)))
+        # Stamped as it leaves (not at the tick's start): a child's state age is then the transport's delay, not
+        # this tick's controller and setpoint too. The position is the newest telemetry, read at the tick's start.
+        self.bus.publish_state(self.encoder.encode(self.clock.now(), link.p_world, link.v_world, acc,
+                                                   str(self.phase)))
         self.published += 1
 
     # ------------------------------------------------------------------------------------ virtual

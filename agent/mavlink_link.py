@@ -27,6 +27,7 @@ import math
 
 from pymavlink.dialects.v20 import common as mav
 
+from agent import mavlink_codec as codec
 from agent.frames import TangentPlane, global_position_int_to_world
 
 Vec3 = tuple[float, float, float]
@@ -93,7 +94,11 @@ def yaw_enu_from_q(q: Quat) -> float:
 
 
 def _finite(*xs: float) -> bool:
-    return all(math.isfinite(x) for x in xs)
+    isfinite = math.isfinite
+    for x in xs:
+        if not isfinite(x):
+            return False
+    return True
 
 
 class _Writer:
@@ -153,9 +158,22 @@ class MavlinkLink:
 
     # ------------------------------------------------------------------------------------- receiving
 
+    @property
+    def fast(self) -> bool:
+        """True when the hot messages skip pymavlink (agent.mavlink_codec): C CRC present, no signing."""
+        return codec.FAST and not self.mav.signing.sign_outgoing
+
     def poll(self, now: float) -> None:
         """Read everything pending, send the heartbeat when due, retransmit unanswered commands."""
+        fast = self.fast
         for chunk in self.transport.recv():
+            if fast and self.mav.buf_len() == 0:  # no partial frame waiting in pymavlink's parser
+                frames, off = codec.split(chunk)
+                for msg_id, src, fields in frames:
+                    self._handle_fast(msg_id, src, fields, now)
+                if off == len(chunk):
+                    continue
+                chunk = chunk[off:]
             try:
                 msgs = self.mav.parse_buffer(chunk)
             except Exception:  # pymavlink raises on CRC/format problems even when robust
@@ -182,6 +200,31 @@ class MavlinkLink:
                 self.failsafe = "autopilot_lost"
             elif not lost and self.failsafe == "autopilot_lost":
                 self.failsafe = None
+
+    def _handle_fast(self, msg_id: int, src: int, f: tuple | None, now: float) -> None:
+        """A message from agent.mavlink_codec.split: the same effect as `_handle` on it."""
+        self.rx_messages += 1
+        if f is None or (self.autopilot_seen and src != self.target_system):
+            return
+        if msg_id == mav.MAVLINK_MSG_ID_LOCAL_POSITION_NED:
+            _, x, y, z, vx, vy, vz = f
+            if self.plane is None and _finite(x, y, z, vx, vy, vz):
+                o = self.origin
+                self.p_world = (o[0] + y, o[1] + x, o[2] - z)
+                self.v_world = (vy, vx, -vz)
+                self.t_pos = now
+        elif msg_id == mav.MAVLINK_MSG_ID_ATTITUDE_QUATERNION:
+            q = (f[1], f[2], f[3], f[4])
+            if _finite(*q):
+                self.q_world = q_ned_frd_to_enu_flu(q)
+                self.t_att = now
+        elif msg_id == mav.MAVLINK_MSG_ID_EXTENDED_SYS_STATE:
+            self.landed_state = f[1]
+        elif msg_id == mav.MAVLINK_MSG_ID_GLOBAL_POSITION_INT:
+            _, lat, lon, alt, _rel, vx, vy, vz, _hdg = f
+            if self.plane is not None and (lat or lon):  # 0, 0: no fix yet
+                self.p_world, self.v_world = global_position_int_to_world(self.plane, lat, lon, alt, vx, vy, vz)
+                self.t_pos = now
 
     def _handle(self, m, now: float) -> None:
         mid = m.get_msgId()
@@ -335,13 +378,19 @@ class MavlinkLink:
         if not (_finite(*q_enu_flu) and _finite(thrust)) or not 0.0 <= thrust <= 1.0:
             self.refused += 1
             return False
-        n = math.sqrt(sum(x * x for x in q_enu_flu))
+        qw, qx, qy, qz = q_enu_flu
+        n = math.sqrt(qw * qw + qx * qx + qy * qy + qz * qz)
         if abs(n - 1.0) > 0.01:
             self.refused += 1
             return False
-        q = q_enu_flu_to_ned_frd(tuple(x / n for x in q_enu_flu))
-        self.mav.set_attitude_target_send(self._time_boot_ms(now), self.target_system, self.target_component,
-                                          ATT_MASK_IGNORE_RATES, q, 0.0, 0.0, 0.0, thrust)
+        q = q_enu_flu_to_ned_frd((qw / n, qx / n, qy / n, qz / n))
+        if self.fast:
+            self._send_fast(codec.SET_ATTITUDE_TARGET, codec.attitude_target_payload(
+                self._time_boot_ms(now), self.target_system, self.target_component, ATT_MASK_IGNORE_RATES, q,
+                0.0, 0.0, 0.0, thrust))
+        else:
+            self.mav.set_attitude_target_send(self._time_boot_ms(now), self.target_system, self.target_component,
+                                              ATT_MASK_IGNORE_RATES, q, 0.0, 0.0, 0.0, thrust)
         self.sent_setpoints += 1
         return True
 
@@ -351,11 +400,23 @@ class MavlinkLink:
             self.refused += 1
             return False
         an, ae, ad = enu_to_ned(a_enu)
-        self.mav.set_position_target_local_ned_send(
-            self._time_boot_ms(now), self.target_system, self.target_component, mav.MAV_FRAME_LOCAL_NED,
-            ACCEL_ONLY_MASK, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, an, ae, ad, 0.0, 0.0)
+        if self.fast:
+            zero = (0.0, 0.0, 0.0)
+            self._send_fast(codec.SET_POSITION_TARGET_LOCAL_NED, codec.position_target_payload(
+                self._time_boot_ms(now), self.target_system, self.target_component, mav.MAV_FRAME_LOCAL_NED,
+                ACCEL_ONLY_MASK, zero, zero, (an, ae, ad), 0.0, 0.0))
+        else:
+            self.mav.set_position_target_local_ned_send(
+                self._time_boot_ms(now), self.target_system, self.target_component, mav.MAV_FRAME_LOCAL_NED,
+                ACCEL_ONLY_MASK, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, an, ae, ad, 0.0, 0.0)
         self.sent_setpoints += 1
         return True
+
+    def _send_fast(self, cls, payload: bytes) -> None:
+        """Frame a packed payload with this link's sequence number and ids (what pymavlink's send does)."""
+        m = self.mav
+        self.transport.send(codec.frame(m.seq, m.srcSystem, m.srcComponent, cls.id, cls.crc_extra, payload))
+        m.seq = (m.seq + 1) & 0xFF
 
     def close(self) -> None:
         close = getattr(self.transport, "close", None)

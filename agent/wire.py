@@ -163,6 +163,17 @@ def _vec(m: dict, key: str, limit: float, rej: Rejections, prefix: str = "") -> 
     return (x, y, z)
 
 
+def _vec_fast(v: Any, limit: float) -> Vec3 | None:
+    """The common case of `_vec` (a list of three floats within +-limit) without counting: None otherwise, and
+    `_vec` then decides and counts the reason. A NaN fails the comparisons, so it goes the long way too."""
+    if type(v) is list and len(v) == 3:
+        x, y, z = v
+        if (type(x) is float and type(y) is float and type(z) is float
+                and -limit <= x <= limit and -limit <= y <= limit and -limit <= z <= limit):
+            return (x, y, z)
+    return None
+
+
 def _unpack(data: bytes, rej: Rejections, prefix: str = "") -> dict | None:
     try:
         m = msgpack.unpackb(data, raw=False, strict_map_key=False)
@@ -206,15 +217,15 @@ class StateValidator:
         if seq < 0:
             rej.add("range")
             return None
-        p = _vec(m, "p", P_MAX_M, rej)
+        p = _vec_fast(m.get("p"), P_MAX_M) or _vec(m, "p", P_MAX_M, rej)
         if p is False:
             return None
-        v = _vec(m, "vel", V_MAX_MPS, rej)
+        v = _vec_fast(m.get("vel"), V_MAX_MPS) or _vec(m, "vel", V_MAX_MPS, rej)
         if v is False:
             return None
-        a = None
-        if "acc" in m and m["acc"] is not None:
-            a = _vec(m, "acc", A_MAX_MPS2, rej)
+        a = m.get("acc")
+        if a is not None:
+            a = _vec_fast(a, A_MAX_MPS2) or _vec(m, "acc", A_MAX_MPS2, rej)
             if a is False:
                 return None
         last = self._last.get(vid)

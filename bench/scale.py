@@ -16,6 +16,9 @@ Figures (all over the window):
 - cpu_percent: utime + stime from /proc/<pid>/stat, % of one core; agent and sim means, total of all of them.
 - rss_mb: VmRSS at the end of the window, max over agents and over sims.
 - zenoh_baseline_us: a bare Zenoh pub/sub pair (bench/zenoh_pair.py) of two more processes at HZ, same window.
+- topology (`--topology`): "mesh", every session a Zenoh peer of every other (the launcher's default), or
+  "router", every session (agents, operator, the baseline pair) a client of one `formation router` process,
+  whose CPU is in the total and in router_cpu_percent. "auto" (default): the mesh up to 16 vehicles.
 """
 
 from __future__ import annotations
@@ -40,6 +43,8 @@ WINDOW_LEAD_S = 0.5
 # The launcher's PX4-style ports (agents 14540 + n, sims 14580 + n) collide beyond 40 vehicles: here the sims
 # bind 1000 above the agents instead.
 SIM_PORT_SHIFT = 1000
+ROUTER_ABOVE = 16  # --topology auto: a peer mesh up to this many vehicles, one router beyond
+ROUTER_PORT_BASE = 17000  # + port offset mod 1000: below the ephemeral range, away from the MAVLink ports
 ERROR_S = 2.0
 CLK_TCK = os.sysconf("SC_CLK_TCK")
 
@@ -115,9 +120,31 @@ def _pct(xs: list[float], q: float) -> float:
     return xs[min(len(xs) - 1, int(q * len(xs)))]
 
 
+def topology_for(n: int, topology: str = "auto") -> str:
+    """"mesh" (every session a peer of every other: N(N-1)/2 links) or "router" (every session a client of one
+    `formation router`: N links); "auto" picks the mesh up to ROUTER_ABOVE vehicles."""
+    if topology == "auto":
+        return "router" if n > ROUTER_ABOVE else "mesh"
+    return topology
+
+
+def _start_router(sup: Supervisor, endpoint: str):
+    child = sup.spawn("router", [sys.executable, "-m", "launcher.cli", "router", "--listen", endpoint])
+    deadline = time.monotonic() + 15.0
+    while time.monotonic() < deadline:
+        if "router ready" in child.log_path.read_text(errors="replace"):
+            return child
+        if not child.alive():
+            break
+        time.sleep(0.05)
+    raise RuntimeError(f"the router did not come up (log: {child.log_path})")
+
+
 def run(n: int, rate_hz: float, duration_s: float, port_offset: int = 5000, log=None,
-        error_s: float = ERROR_S) -> dict:
+        error_s: float = ERROR_S, topology: str = "auto") -> dict:
     log = log or (lambda msg: None)
+    topology = topology_for(n, topology)
+    router_ep = f"tcp/127.0.0.1:{ROUTER_PORT_BASE + port_offset % 1000}"
     with tempfile.TemporaryDirectory(prefix="bench-scale-") as d:
         d = Path(d)
         src = d / "gen.toml"
@@ -128,6 +155,8 @@ def run(n: int, rate_hz: float, duration_s: float, port_offset: int = 5000, log=
         # refuse the start.
         with open(src, "a") as f:
             f.write("\n[comms]\nmax_clock_offset_ms = 1000.0\n")
+            if topology == "router":
+                f.write(f'\n[network]\nmode = "client"\nlisten = []\nconnect = ["{router_ep}"]\nmulticast = false\n')
         opts = LaunchOptions(scenario=str(src), out=str(d / "run"), port_offset=port_offset, quiet=True)
         sc, out = prepare(opts)
         plan = FormationPlan(sc)
@@ -135,13 +164,19 @@ def run(n: int, rate_hz: float, duration_s: float, port_offset: int = 5000, log=
         fleet = BenchFleet(sc, out, opts, sup)
         zkey = f"bench/{fleet_name}/zenoh_pair"
         zfile = d / "zenoh_pair.json"
+        router = None
         try:
             t_launch = time.monotonic()
+            zargs = []
+            if topology == "router":
+                router = _start_router(sup, router_ep)
+                zargs = ["--connect", router_ep]
             fleet.start_processes()
             py = sys.executable
-            zsub = sup.spawn("zenoh-sub", [py, "-m", "bench.zenoh_pair", "sub", "--key", zkey, "--out", str(zfile)])
+            zsub = sup.spawn("zenoh-sub", [py, "-m", "bench.zenoh_pair", "sub", "--key", zkey, "--out", str(zfile)]
+                             + zargs)
             zpub = sup.spawn("zenoh-pub", [py, "-m", "bench.zenoh_pair", "pub", "--key", zkey, "--rate",
-                                           repr(rate_hz)])
+                                           repr(rate_hz)] + zargs)
             seq = Sequencer(sc, fleet)
             seq.wait_until("every agent ready", lambda s: all(s.get(i, {}).get("ready") for i in seq.ids),
                            60.0 + 2.0 * n)
@@ -154,8 +189,9 @@ def run(n: int, rate_hz: float, duration_s: float, port_offset: int = 5000, log=
             _sleep_until(fleet, start_t + WINDOW_LEAD_S)
             agents = {c.name: c.pid for c in fleet.children_by_role["agent"]}
             sims = {c.name: c.pid for c in fleet.children_by_role["sim"]}
+            others = [router.pid] if router is not None else []  # the router's routing is the fleet's cost too
             st0, _ = fleet.snapshot()
-            c0 = {pid: cpu_s(pid) for pid in [*agents.values(), *sims.values()]}
+            c0 = {pid: cpu_s(pid) for pid in [*agents.values(), *sims.values(), *others]}
             w0 = time.monotonic()
             wall0 = time.time()
             _sleep_until(fleet, start_t + WINDOW_LEAD_S + duration_s)
@@ -174,6 +210,8 @@ def run(n: int, rate_hz: float, duration_s: float, port_offset: int = 5000, log=
                 if z in locals():
                     sup.stop([locals()[z]])
             fleet.stop()
+            if router is not None:
+                sup.stop([router])
             sup.stop()
         span = w1 - w0
         cpu = {pid: 100.0 * (c1[pid] - c0[pid]) / span for pid in c0}
@@ -208,6 +246,8 @@ def run(n: int, rate_hz: float, duration_s: float, port_offset: int = 5000, log=
             "zenoh_baseline_us": {"one_way_p50": round(_pct(zlat, 0.5), 1) if zlat else None,
                                   "one_way_p99": round(_pct(zlat, 0.99), 1) if zlat else None},
             "formation_error_final_m": None if err is None else round(err, 4),
+            "topology": topology,
+            "router_cpu_percent": round(sum(cpu[p] for p in others), 2) if others else None,  # in the total
         }
         log("cpu % per agent: " + ", ".join(f"{name.split('-')[1]}: {cpu[pid]:.2f}" for name, pid in agents.items()))
         log("cpu % per sim: " + ", ".join(f"{name.split('-')[1]}: {cpu[pid]:.2f}" for name, pid in sims.items()))
@@ -260,11 +300,13 @@ def main(argv=None) -> int:
     ap.add_argument("--port-offset", type=int, default=5000,
                     help="shifts the MAVLink ports (default 5000: below the ephemeral range 32768+)")
     ap.add_argument("--error-s", type=float, default=ERROR_S, help="formation error sampling after the window, s")
+    ap.add_argument("--topology", choices=("auto", "mesh", "router"), default="auto",
+                    help=f"Zenoh topology: peer mesh, one router, or auto (mesh up to {ROUTER_ABOVE} vehicles)")
     ap.add_argument("--json", action="store_true")
     a = ap.parse_args(argv)
     res = run(a.vehicles, a.rate, a.duration, a.port_offset,
               log=None if a.json else (lambda m: print(f"[bench.scale] {m}", file=sys.stderr, flush=True)),
-              error_s=a.error_s)
+              error_s=a.error_s, topology=a.topology)
     print(json.dumps(res) if a.json else json.dumps(res, indent=1))
     return 0
 

@@ -7,7 +7,8 @@ The publisher sends a state-sized msgpack map (~110 bytes, its `time.time()` ins
 QoS (DROP, express, REAL_TIME) at HZ on absolute deadlines; the subscriber (a default-callback subscriber,
 as the agents have) stamps each sample with `time.time()` on arrival and, when stopped, writes
 [[recv_t, one_way_s], ...] as JSON. Both use the agents' default network config (peer, loopback, multicast
-scouting on lo). bench/scale.py runs the pair alongside the fleet, so both see the same load.
+scouting on lo), or with `--connect ENDPOINT` are clients of that router, as the agents then are.
+bench/scale.py runs the pair alongside the fleet, so both see the same load.
 """
 
 from __future__ import annotations
@@ -29,18 +30,22 @@ def _stopper() -> threading.Event:
     return stop
 
 
-def _session():
+def _session(connect: str | None = None):
+    """The agents' default config (peer mesh), or a client of the router at `connect` (bench.scale --topology
+    router: the same path the agents' samples take)."""
     import zenoh
 
     from agent.bus import zenoh_config
+    from agent.scenario import Network
 
-    return zenoh, zenoh.open(zenoh_config())
+    net = Network(mode="client", listen=(), connect=(connect,), multicast=False) if connect else None
+    return zenoh, zenoh.open(zenoh_config(net))
 
 
-def sub(key: str, out: str) -> int:
+def sub(key: str, out: str, connect: str | None = None) -> int:
     stop = _stopper()
     rows: list[tuple[float, float]] = []
-    zenoh, s = _session()
+    zenoh, s = _session(connect)
     with s:
         def cb(sample) -> None:
             now = time.time()
@@ -57,9 +62,9 @@ def sub(key: str, out: str) -> int:
     return 0
 
 
-def pub(key: str, rate_hz: float) -> int:
+def pub(key: str, rate_hz: float, connect: str | None = None) -> int:
     stop = _stopper()
-    zenoh, s = _session()
+    zenoh, s = _session(connect)
     with s:
         p = s.declare_publisher(key, congestion_control=zenoh.CongestionControl.DROP, express=True,
                                 priority=zenoh.Priority.REAL_TIME)
@@ -87,8 +92,9 @@ def main(argv=None) -> int:
     ap.add_argument("--key", required=True)
     ap.add_argument("--rate", type=float, default=100.0)
     ap.add_argument("--out")
+    ap.add_argument("--connect", metavar="ENDPOINT", help="be a client of this router (default: peer mesh)")
     a = ap.parse_args(argv)
-    return sub(a.key, a.out) if a.role == "sub" else pub(a.key, a.rate)
+    return sub(a.key, a.out, a.connect) if a.role == "sub" else pub(a.key, a.rate, a.connect)
 
 
 if __name__ == "__main__":

@@ -26,6 +26,7 @@ from __future__ import annotations
 import argparse
 import json
 import os
+import shutil
 import statistics
 import sys
 import tempfile
@@ -36,7 +37,7 @@ from agent.formation import FormationPlan
 from bench.scenario_gen import write
 from launcher.launch import AGENT_PORT_BASE, LaunchOptions, MultiProcessFleet, prepare
 from launcher.metrics import edge_errors_now
-from launcher.sequence import Sequencer
+from launcher.sequence import RunAborted, Sequencer
 from launcher.supervise import Supervisor
 
 WINDOW_LEAD_S = 0.5
@@ -44,6 +45,7 @@ WINDOW_LEAD_S = 0.5
 # bind 1000 above the agents instead.
 SIM_PORT_SHIFT = 1000
 ROUTER_ABOVE = 16  # --topology auto: a peer mesh up to this many vehicles, one router beyond
+ROUTER_NICE = -10  # a root benchmark raises the router's priority (below, why)
 ROUTER_PORT_BASE = 17000  # + port offset mod 1000: below the ephemeral range, away from the MAVLink ports
 ERROR_S = 2.0
 CLK_TCK = os.sysconf("SC_CLK_TCK")
@@ -133,6 +135,10 @@ def _start_router(sup: Supervisor, endpoint: str):
     deadline = time.monotonic() + 15.0
     while time.monotonic() < deadline:
         if "router ready" in child.log_path.read_text(errors="replace"):
+            try:  # every sample of the fleet passes through it: it must not wait behind 2N vehicle processes
+                os.setpriority(os.PRIO_PROCESS, child.pid, ROUTER_NICE)
+            except (PermissionError, OSError):  # not root: it runs at the default priority
+                pass
             return child
         if not child.alive():
             break
@@ -141,7 +147,7 @@ def _start_router(sup: Supervisor, endpoint: str):
 
 
 def run(n: int, rate_hz: float, duration_s: float, port_offset: int = 5000, log=None,
-        error_s: float = ERROR_S, topology: str = "auto") -> dict:
+        error_s: float = ERROR_S, topology: str = "auto", keep_logs: str | None = None) -> dict:
     log = log or (lambda msg: None)
     topology = topology_for(n, topology)
     router_ep = f"tcp/127.0.0.1:{ROUTER_PORT_BASE + port_offset % 1000}"
@@ -205,6 +211,11 @@ def run(n: int, rate_hz: float, duration_s: float, port_offset: int = 5000, log=
             log(f"window done; final formation error {err}")
             problems = fleet.problems()
             seq.land(40.0)
+        except BaseException:
+            if keep_logs:  # the temporary run folder goes away: keep the children's logs for the post-mortem
+                shutil.copytree(out / "logs", Path(keep_logs), dirs_exist_ok=True)
+                log(f"logs kept in {keep_logs}")
+            raise
         finally:
             for z in ("zsub", "zpub"):
                 if z in locals():
@@ -302,11 +313,16 @@ def main(argv=None) -> int:
     ap.add_argument("--error-s", type=float, default=ERROR_S, help="formation error sampling after the window, s")
     ap.add_argument("--topology", choices=("auto", "mesh", "router"), default="auto",
                     help=f"Zenoh topology: peer mesh, one router, or auto (mesh up to {ROUTER_ABOVE} vehicles)")
+    ap.add_argument("--keep-logs", metavar="DIR", help="on a failed run, copy the processes' logs to DIR")
     ap.add_argument("--json", action="store_true")
     a = ap.parse_args(argv)
-    res = run(a.vehicles, a.rate, a.duration, a.port_offset,
-              log=None if a.json else (lambda m: print(f"[bench.scale] {m}", file=sys.stderr, flush=True)),
-              error_s=a.error_s, topology=a.topology)
+    try:
+        res = run(a.vehicles, a.rate, a.duration, a.port_offset,
+                  log=None if a.json else (lambda m: print(f"[bench.scale] {m}", file=sys.stderr, flush=True)),
+                  error_s=a.error_s, topology=a.topology, keep_logs=a.keep_logs)
+    except (RunAborted, RuntimeError) as e:
+        print(f"bench.scale: {a.vehicles} vehicles at {a.rate:g} Hz did not fly: {e}", file=sys.stderr)
+        return 1
     print(json.dumps(res) if a.json else json.dumps(res, indent=1))
     return 0
 

@@ -15,6 +15,54 @@ from pymavlink.dialects.v20 import common as mavlink
 _MCRF4XX = getattr(mavlink, "mcrf4xx", None)  # pymavlink's C CRC (fastcrc), None without it
 _HEADER = struct.Struct("<BBBBBBBHB")
 _CRC = struct.Struct("<H")
+_V2_OVERHEAD = mavlink.HEADER_LEN_V2 + 2  # header + CRC, no signature
+
+# The receive fast path (`_decode_fast`): messages that arrive at the control rate. Per id: the pymavlink
+# class, its crc_extra as a byte, the zero padding that restores a truncated payload to full length, and
+# (wire index, array length) per constructor argument, as pymavlink's decode orders them.
+_FAST_RX_IDS = (mavlink.MAVLINK_MSG_ID_SET_ATTITUDE_TARGET, mavlink.MAVLINK_MSG_ID_SET_POSITION_TARGET_LOCAL_NED,
+                mavlink.MAVLINK_MSG_ID_HEARTBEAT)
+
+
+def _fast_spec(cls):
+    assert "s" not in cls.unpacker.format  # char fields would need pymavlink's NUL stripping
+    lengths = cls.lengths
+    fields = tuple((sum(lengths[:o]), lengths[o]) for o in cls.orders)
+    return cls, bytes((cls.crc_extra,)), bytes(cls.unpacker.size), cls.unpacker, fields
+
+
+_FAST_RX = {mid: _fast_spec(mavlink.mavlink_map[mid]) for mid in _FAST_RX_IDS}
+
+
+def _decode_fast(mav, data: bytes):
+    """One datagram holding exactly one unsigned MAVLink 2 frame of a `_FAST_RX` type with a good CRC -> the
+    message pymavlink's parser would give, with the parser's counters updated as it would; None for anything
+    else (nothing touched), which then goes through pymavlink: pymavlink stays the judge of every doubtful
+    frame (bad CRC, signing, unknown flags, several or partial frames), this only skips its byte-wise
+    buffering (tens of us per message)."""
+    n = len(data)
+    if n < _V2_OVERHEAD or data[0] != 253 or data[2] != 0 or n != data[1] + _V2_OVERHEAD:
+        return None
+    msg_id = data[7] | (data[8] << 8) | (data[9] << 16)
+    spec = _FAST_RX.get(msg_id)
+    if spec is None:
+        return None
+    cls, extra, pad, unpacker, fields = spec
+    crc = data[-2] | (data[-1] << 8)
+    if _MCRF4XX(extra, _MCRF4XX(data[1:-2], 0xFFFF)) != crc:
+        return None
+    # Zero-truncated payload padded back to full length (pymavlink pads, and cuts anything longer).
+    t = unpacker.unpack_from(data[10:-2] + pad)
+    m = cls(*[t[i] if k == 1 else list(t[i:i + k]) for i, k in fields])
+    m._msgbuf = bytearray(data)
+    m._payload = m._msgbuf[6:-2]  # sic: pymavlink's offset (a MAVLink 1 header length)
+    m._crc = crc
+    m._header = mavlink.MAVLink_header(msg_id, 0, data[3], data[1], data[4], data[5], data[6])
+    mav.total_bytes_received += n
+    mav.total_packets_received += 1
+    mav.have_prefix_error = False
+    mav.expected_length = _V2_OVERHEAD
+    return m
 
 # Default stream rates (Hz) on the offboard link; LOCAL_POSITION_NED and ATTITUDE_QUATERNION follow
 # [sim].telemetry_rate_hz. Every message id here can also be set with SET_MESSAGE_INTERVAL.
@@ -45,6 +93,7 @@ class Link:
         self.sent = 0
         self.received = 0
         self.bad = 0
+        self.fast_receive = _MCRF4XX is not None  # False: every datagram through pymavlink's parser (tests)
 
     def send(self, msg) -> None:
         mav = self.mav
@@ -74,9 +123,18 @@ class Link:
 
     def receive(self) -> list:
         out = []
+        mav = self.mav
+        # The fast path only when pymavlink would accept what it accepts: no signing key (unsigned frames
+        # may then be refused), no parser callback to call.
+        fast = self.fast_receive and mav.signing.secret_key is None and mav.callback is None
         for data in self.transport.recv():
+            if fast and len(mav.buf) == mav.buf_index:  # nothing of an earlier datagram pending in pymavlink
+                m = _decode_fast(mav, data)
+                if m is not None:
+                    out.append(m)
+                    continue
             try:
-                msgs = self.mav.parse_buffer(data) or []
+                msgs = mav.parse_buffer(data) or []
             except mavlink.MAVError:
                 self.bad += 1
                 continue

@@ -330,9 +330,11 @@ class MemoryHub:
         self.clock = clock
         self.buses: dict[int, MemoryBus] = {}
         self.taps: list[Callable[[str, bytes], None]] = []
+        self._children: dict[int, list[MemoryBus]] = {}  # state routing: src -> subscribed buses
 
     def bus(self, vid: int, parents: Iterable[int]) -> MemoryBus:
         b = MemoryBus(self, vid, tuple(parents))
+        self._children.clear()
         for other in self.buses.values():  # others' parents that are this one see its token appear
             if vid in other.parents:
                 other._alive.append((vid, True))
@@ -351,13 +353,20 @@ class MemoryHub:
         for tap in self.taps:
             tap(key, data)
         if key.endswith("/state"):
-            now = self.clock.now()
-            for b in self.buses.values():
-                if src in b.parents:
-                    b._states.append((src, now, data))
+            self.put_state(src, data)
+
+    def put_state(self, src: int, data: bytes) -> None:
+        """A state from `src` to the buses that subscribe to it (its children), as Zenoh would deliver it."""
+        children = self._children.get(src)
+        if children is None:  # the routing table, rebuilt when a bus joins or leaves
+            children = self._children[src] = [b for b in self.buses.values() if src in b.parents]
+        now = self.clock.now()
+        for b in children:
+            b._states.append((src, now, data))
 
     def _leave(self, vid: int) -> None:
         self.buses.pop(vid, None)
+        self._children.clear()
         for b in self.buses.values():
             if vid in b.parents:
                 b._alive.append((vid, False))

@@ -50,7 +50,7 @@ import math
 import random
 from collections import Counter
 from dataclasses import dataclass
-from typing import Any
+from typing import Any, NamedTuple
 
 import msgpack
 
@@ -63,9 +63,9 @@ COMMANDS = ("takeoff", "start", "land", "hold", "goto")
 Vec3 = tuple[float, float, float]
 
 
-@dataclass(frozen=True, slots=True)
-class State:
-    """One accepted state sample (world ENU, SI)."""
+class State(NamedTuple):
+    """One accepted state sample (world ENU, SI). Immutable; a NamedTuple rather than a frozen dataclass
+    because one is built per received sample (a frozen dataclass's __init__ costs ~4x as much)."""
 
     id: int
     seq: int

@@ -38,6 +38,7 @@ class InProcFleet:
         self.hub = MemoryHub(sc.fleet, self.clock)
         self.statuses: dict[int, dict] = {}
         self.states: dict[int, dict] = {}
+        self._state_bytes: dict[int, bytes] = {}
         self.recorder = recorder
         self.hub.taps.append(self._tap)
         self.sims: list[SimAutopilot] = []
@@ -65,7 +66,7 @@ class InProcFleet:
             if m is not None:
                 self.statuses[vid] = m
         elif key.endswith("/state"):
-            self.states[vid] = msgpack.unpackb(data)
+            self._state_bytes[vid] = data  # decoded when someone looks (snapshot), not 50-100 times a second
 
     # FleetIO
     def now(self) -> float:
@@ -86,6 +87,9 @@ class InProcFleet:
         self.clock.set(end)
 
     def snapshot(self):
+        for vid, data in self._state_bytes.items():
+            self.states[vid] = msgpack.unpackb(data)
+        self._state_bytes.clear()
         return dict(self.statuses), dict(self.states)
 
     def send(self, cmd: str, **fields):

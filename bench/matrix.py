@@ -21,9 +21,13 @@ import sys
 import time
 from pathlib import Path
 
-SCALE = [(4, 100), (8, 100), (16, 100), (4, 50), (8, 50), (16, 50), (32, 50), (48, 50)]
+# (vehicles, control rate Hz, Zenoh topology): the peer mesh where it is the launcher's default, one router where
+# the mesh's N^2 links cost more than the extra hop (16 at 100 Hz is measured both ways).
+SCALE = [(4, 100, "mesh"), (8, 100, "mesh"), (16, 100, "mesh"), (16, 100, "router"), (4, 50, "mesh"),
+         (8, 50, "mesh"), (16, 50, "mesh"), (32, 50, "router"), (48, 50, "router")]
 SCALE_WINDOW_S = 10.0
 INPROC = [1, 16, 64]
+INPROC_WORKERS = [1, 2]
 INPROC_DURATION_S = 10.0
 
 
@@ -52,10 +56,11 @@ def run(out: Path, runs: int, only: set[str], max_n: int = 10**6) -> None:
         if "agent" in only:
             jobs.append(("agent", ["--startup-runs", "3"], 120.0))
         if "inproc" in only:
-            jobs += [("inproc", ["--vehicles", str(n), "--duration", str(INPROC_DURATION_S)], 600.0) for n in INPROC]
+            jobs += [("inproc", ["--vehicles", str(n), "--duration", str(INPROC_DURATION_S), "--workers", str(w)],
+                      600.0) for n in INPROC for w in INPROC_WORKERS]
         if "scale" in only:
-            jobs += [("scale", ["--vehicles", str(n), "--rate", str(hz), "--duration", str(SCALE_WINDOW_S)], 400.0)
-                     for n, hz in SCALE if n <= max_n]
+            jobs += [("scale", ["--vehicles", str(n), "--rate", str(hz), "--duration", str(SCALE_WINDOW_S),
+                                "--topology", topo], 400.0) for n, hz, topo in SCALE if n <= max_n]
         for bench, args, timeout in jobs:
             row = _one(bench, args, timeout)
             row["pass"] = k + 1
@@ -85,6 +90,12 @@ def _fmt(x, nd=1):
     return f"{x:.{nd}f}"
 
 
+def _router(rs: list[dict]) -> str:
+    """' (router x)' when the fleet went through a router (its CPU is inside the total)."""
+    r = _med(rs, "router_cpu_percent")
+    return "" if r is None else f" (router {r:.1f})"
+
+
 def load_rows(path: Path) -> list[dict]:
     return [json.loads(line) for line in path.read_text().splitlines() if line.strip()]
 
@@ -97,33 +108,34 @@ def report(path: Path, figure: Path | None) -> str:
     for r in ok:
         if r["bench"] == "scale":
             res = r["result"]
-            scale.setdefault((res["vehicles"], res["rate_hz"]), []).append(res)
-    lines.append("| N | rate Hz | runs | achieved min / p50 Hz | misses % | state age p50 / p99 / max ms | "
+            scale.setdefault((res["vehicles"], res["rate_hz"], res.get("topology", "mesh")), []).append(res)
+    lines.append("| N | rate Hz | topology | runs | achieved min / p50 Hz | misses % | state age p50 / p99 / max ms | "
                  "e2e p50 / p99 ms | CPU agent / sim / total % | RSS agent / sim MB | Zenoh one-way p50 / p99 us "
                  "| age p50 / Zenoh p50 | formation error m |")
-    lines.append("|---|---|---|---|---|---|---|---|---|---|---|---|")
-    for (n, hz), rs in sorted(scale.items(), key=lambda kv: (-kv[0][1], kv[0][0])):
+    lines.append("|---|---|---|---|---|---|---|---|---|---|---|---|---|")
+    for (n, hz, topo), rs in sorted(scale.items(), key=lambda kv: (-kv[0][1], kv[0][0], kv[0][2])):
         age50, z50 = _med(rs, "state_age_ms", "p50"), _med(rs, "zenoh_baseline_us", "one_way_p50")
         ratio = None if not (age50 and z50) else age50 * 1e3 / z50
         miss = _med(rs, "deadline_miss_fraction")
         lines.append(
-            f"| {n} | {hz:g} | {len(rs)} | {_fmt(_med(rs, 'achieved_rate_hz', 'min'), 2)} / "
+            f"| {n} | {hz:g} | {topo} | {len(rs)} | {_fmt(_med(rs, 'achieved_rate_hz', 'min'), 2)} / "
             f"{_fmt(_med(rs, 'achieved_rate_hz', 'p50'), 2)} | {_fmt(None if miss is None else 100 * miss, 3)} | "
             f"{_fmt(age50, 2)} / {_fmt(_med(rs, 'state_age_ms', 'p99'), 2)} / "
             f"{_fmt(_med(rs, 'state_age_ms', 'max'))} | "
             f"{_fmt(_med(rs, 'e2e_latency_ms', 'p50'), 2)} / {_fmt(_med(rs, 'e2e_latency_ms', 'p99'), 2)} | "
             f"{_fmt(_med(rs, 'cpu_percent', 'agent_mean'), 2)} / {_fmt(_med(rs, 'cpu_percent', 'sim_mean'), 2)} / "
-            f"{_fmt(_med(rs, 'cpu_percent', 'total'))} | {_fmt(_med(rs, 'rss_mb', 'agent_max'))} / "
+            f"{_fmt(_med(rs, 'cpu_percent', 'total'))}{_router(rs)} | {_fmt(_med(rs, 'rss_mb', 'agent_max'))} / "
             f"{_fmt(_med(rs, 'rss_mb', 'sim_max'))} | {_fmt(z50, 0)} / "
             f"{_fmt(_med(rs, 'zenoh_baseline_us', 'one_way_p99'), 0)}"
             f" | {_fmt(ratio, 1)}x | {_fmt(_med(rs, 'formation_error_final_m'), 3)} |")
     inproc = {}
     for r in ok:
         if r["bench"] == "inproc":
-            inproc.setdefault(r["result"]["vehicles"], []).append(r["result"])
-    lines += ["", "| N | runs | kernel | sim s | wall s | realtime factor |", "|---|---|---|---|---|---|"]
-    for n, rs in sorted(inproc.items()):
-        lines.append(f"| {n} | {len(rs)} | {rs[0].get('kernel', '-')} | {_fmt(_med(rs, 'sim_seconds'))} | "
+            res = r["result"]
+            inproc.setdefault((res["vehicles"], res.get("workers", 1)), []).append(res)
+    lines += ["", "| N | workers | runs | kernel | sim s | wall s | realtime factor |", "|---|---|---|---|---|---|---|"]
+    for (n, w), rs in sorted(inproc.items()):
+        lines.append(f"| {n} | {w} | {len(rs)} | {rs[0].get('kernel', '-')} | {_fmt(_med(rs, 'sim_seconds'))} | "
                      f"{_fmt(_med(rs, 'wall_seconds'), 2)} | {_fmt(_med(rs, 'realtime_factor'), 2)}x |")
     agent = [r["result"] for r in ok if r["bench"] == "agent"]
     if agent:
@@ -150,10 +162,15 @@ def _figure(scale: dict, path: Path) -> None:
 
     fig, (ax1, ax2) = plt.subplots(1, 2, figsize=(10, 4))
     for hz, marker, color in ((100.0, "o", "tab:blue"), (50.0, "s", "tab:red")):
-        ns = sorted(n for (n, h) in scale if h == hz)
+        # one curve per rate: the router rows where the matrix has both (16 at 100 Hz), the mesh otherwise
+        best = {}
+        for (n, h, topo), r in scale.items():
+            if h == hz and (n not in best or topo == "router"):
+                best[n] = r
+        ns = sorted(best)
         if not ns:
             continue
-        rs = [scale[(n, hz)] for n in ns]
+        rs = [best[n] for n in ns]
         ax1.plot(ns, [_med(r, "cpu_percent", "total") for r in rs], marker=marker, color=color,
                  label=f"total, {hz:g} Hz")
         ax1.plot(ns, [_med(r, "cpu_percent", "agent_mean") * n for n, r in zip(ns, rs, strict=True)],

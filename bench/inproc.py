@@ -2,6 +2,8 @@
 
 Runs the real `formation launch --inproc` machinery (InProcFleet + Sequencer: take-off, the formation phase,
 landing) on a generated N-vehicle scenario at 1 kHz physics and reports simulated seconds over wall seconds.
+`--workers K` splits the vehicles over K processes (launcher/inproc_workers.py; starting them is not timed);
+"workers" in the JSON is the number actually used (at most one per vehicle).
 
 The simulator's inner loop (sim.kernel) runs numba-compiled here when numba is importable, unless
 FORMATION_SIM_NUMBA=0 (or --no-numba); the one-off compile / cache load is done before the clock starts and
@@ -19,12 +21,12 @@ from pathlib import Path
 
 from agent.scenario import load_scenario
 from bench.scenario_gen import write
-from launcher.inproc import InProcFleet
+from launcher.inproc import make_fleet
 from launcher.sequence import Sequencer
 from sim import kernel
 
 
-def run(n: int, duration_s: float, rate_hz: float, use_numba: bool | None = None) -> dict:
+def run(n: int, duration_s: float, rate_hz: float, use_numba: bool | None = None, workers: int = 1) -> dict:
     if use_numba is None:
         use_numba = kernel.numba_wanted(default=True)
     t0 = time.perf_counter()
@@ -35,15 +37,18 @@ def run(n: int, duration_s: float, rate_hz: float, use_numba: bool | None = None
         path = Path(d) / "scenario.toml"
         write(path, n, duration_s=duration_s, rate_hz=rate_hz)
         sc = load_scenario(path)
-        fleet = InProcFleet(sc, path)
-        t0_sim = fleet.now()
-        w0 = time.perf_counter()
-        Sequencer(sc, fleet, poll_s=0.1).run()
-        wall = time.perf_counter() - w0
-        sim = fleet.now() - t0_sim
+        fleet = make_fleet(sc, path, workers=workers)
+        try:
+            t0_sim = fleet.now()
+            w0 = time.perf_counter()
+            Sequencer(sc, fleet, poll_s=0.1).run()
+            wall = time.perf_counter() - w0
+            sim = fleet.now() - t0_sim
+        finally:
+            fleet.close()
     return {"vehicles": n, "sim_seconds": round(sim, 2), "wall_seconds": round(wall, 3),
             "realtime_factor": round(sim / wall, 2), "kernel": "numba" if compiled else "python",
-            "kernel_load_s": round(load_s, 3)}
+            "kernel_load_s": round(load_s, 3), "workers": getattr(fleet, "workers", 1)}
 
 
 def main(argv=None) -> int:
@@ -52,12 +57,16 @@ def main(argv=None) -> int:
     ap.add_argument("--duration", type=float, default=20.0, help="formation phase, s (plus take-off/landing)")
     ap.add_argument("--rate", type=float, default=50.0, help="control rate, Hz")
     ap.add_argument("--no-numba", action="store_true", help="plain-Python kernel (default: numba if importable)")
+    ap.add_argument("--workers", type=int, default=1, help="processes the vehicles are split over (default 1)")
     ap.add_argument("--json", action="store_true")
     args = ap.parse_args(argv)
-    res = run(args.vehicles, args.duration, args.rate, False if args.no_numba else None)
+    if args.workers < 1:
+        print(f"python -m bench.inproc: error: --workers must be >= 1, got {args.workers}", file=sys.stderr)
+        return 2
+    res = run(args.vehicles, args.duration, args.rate, False if args.no_numba else None, args.workers)
     print(json.dumps(res) if args.json else
           f"{res['vehicles']} vehicles: {res['sim_seconds']} s simulated in {res['wall_seconds']} s wall "
-          f"= {res['realtime_factor']}x real time")
+          f"= {res['realtime_factor']}x real time ({res['workers']} worker{'s' if res['workers'] > 1 else ''})")
     return 0
 
 

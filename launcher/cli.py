@@ -37,10 +37,18 @@ def cmd_plot(args) -> int:
 def cmd_launch(args) -> int:
     from launcher.launch import LaunchOptions, run_launch
 
-    return run_launch(LaunchOptions(
-        scenario=args.scenario, out=args.out, speed=args.speed, inproc=args.inproc, overrides=tuple(args.set),
-        force=args.force, overwrite=args.overwrite, port_offset=args.port_offset, quiet=args.quiet,
-        secure=args.secure))
+    if args.workers < 1:
+        return _fail(f"--workers must be >= 1, got {args.workers}")
+    if args.workers != 1 and not args.inproc:
+        return _fail("--workers splits the lockstep run (--inproc) over processes; add --inproc")
+    kw = dict(scenario=args.scenario, out=args.out, speed=args.speed, inproc=args.inproc, overrides=tuple(args.set),
+              force=args.force, overwrite=args.overwrite, port_offset=args.port_offset, quiet=args.quiet,
+              secure=args.secure)
+    if args.inproc:
+        from launcher.inproc import InProcLaunchOptions
+
+        return run_launch(InProcLaunchOptions(**kw, workers=args.workers))
+    return run_launch(LaunchOptions(**kw))
 
 
 def cmd_cmd(args) -> int:
@@ -109,6 +117,8 @@ def build_parser() -> argparse.ArgumentParser:
                     "time)")
     la.add_argument("--inproc", action="store_true", help="every agent and simulator in this process, lockstep, "
                     "deterministic, faster than real time")
+    la.add_argument("--workers", type=int, default=1, metavar="K", help="--inproc: split the vehicles over K "
+                    "processes (default 1: everything in this process)")
     la.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="override a scenario key, "
                     "e.g. control.zeta=0")
     la.add_argument("--force", action="store_true", help="fly even when formation check says it cannot converge")

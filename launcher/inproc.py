@@ -5,11 +5,15 @@ The same `agent.loop.Agent` (controller, neighbour table, phases, MAVLink link) 
 run; only the transports differ: MAVLink bytes go through in-memory datagram pipes, Zenoh through
 `agent.bus.MemoryHub`, and one manual clock is stepped: physics up to the next control instant, then every
 agent ticks once at that instant. Deterministic, and far faster than real time.
+
+`--workers K` (K > 1) splits the vehicles over K processes in the same lockstep: launcher/inproc_workers.py
+(states cross workers one control period late). K = 1 is this module's single-process fleet, unchanged.
 """
 
 from __future__ import annotations
 
 import math
+from dataclasses import dataclass
 from pathlib import Path
 
 import msgpack
@@ -20,6 +24,7 @@ from agent.clock import ManualClock
 from agent.loop import Agent
 from agent.mavlink_link import MavlinkLink, link_frame_options
 from agent.scenario import Scenario
+from launcher.launch import LaunchOptions
 from launcher.sequence import Sequencer, Timeline
 from sim.autopilot import SimAutopilot
 from sim.config import load_sim_config
@@ -28,7 +33,50 @@ from sim.transport import MemoryTransport
 T0_S = 1000.0  # the lockstep run clock starts here (any value; not 0, so no "unset" look-alike)
 
 
-class InProcFleet:
+@dataclass(frozen=True)
+class InProcLaunchOptions(LaunchOptions):
+    """LaunchOptions plus the lockstep's worker count (`--inproc --workers K`); run_launch hands opts through."""
+
+    workers: int = 1
+
+
+def add_vehicle(sc: Scenario, scenario_file: Path, v, hub: MemoryHub, clock, sims: list, agents: list) -> None:
+    """One vehicle of a lockstep fleet: its sim (none for a virtual leader) and agent over memory pipes."""
+    link = None
+    if v.role != "virtual":
+        sim_end, agent_end = MemoryTransport.pair()
+        sims.append(SimAutopilot(load_sim_config(scenario_file, v.id), sim_end, clock))
+        link = MavlinkLink(agent_end, clock, sysid=v.id, **link_frame_options(sc, v.id))
+    bus = hub.bus(v.id, [e.parent for e in sc.parents(v.id)])
+    agents.append(Agent(sc, v.id, bus, clock, link, late_join=False))
+
+
+class LockstepIO:
+    """The FleetIO both lockstep fleets share (this process alone, or K workers): the run clock, the snapshot of
+    what the taps saw, commands. Subclasses set clock, sc, recorder, statuses, states, _state_bytes."""
+
+    def now(self) -> float:
+        return self.clock.now()
+
+    def snapshot(self):
+        for vid, data in self._state_bytes.items():
+            self.states[vid] = msgpack.unpackb(data)
+        self._state_bytes.clear()
+        return dict(self.statuses), dict(self.states)
+
+    def send(self, cmd: str, **fields):
+        c = wire.Command(cmd, f"{cmd}-{len(self.statuses)}-{self.clock.now():.3f}", self.clock.now(), **fields)
+        self.resend(c)
+        return c
+
+    def resend(self, command) -> None:
+        data = wire.encode_command(command)
+        if self.recorder is not None:
+            self.recorder.write(f"formation/{self.sc.fleet}/cmd", data, self.clock.now())
+        self._publish_command(data)
+
+
+class InProcFleet(LockstepIO):
     """FleetIO for the lockstep mode. `advance` steps the whole fleet; `snapshot` reads the memory hub."""
 
     def __init__(self, sc: Scenario, scenario_file: Path, recorder=None):
@@ -44,13 +92,7 @@ class InProcFleet:
         self.sims: list[SimAutopilot] = []
         self.agents: list[Agent] = []
         for v in sc.vehicles:
-            link = None
-            if v.role != "virtual":
-                sim_end, agent_end = MemoryTransport.pair()
-                self.sims.append(SimAutopilot(load_sim_config(scenario_file, v.id), sim_end, self.clock))
-                link = MavlinkLink(agent_end, self.clock, sysid=v.id, **link_frame_options(sc, v.id))
-            bus = self.hub.bus(v.id, [e.parent for e in sc.parents(v.id)])
-            self.agents.append(Agent(sc, v.id, bus, self.clock, link, late_join=False))
+            add_vehicle(sc, scenario_file, v, self.hub, self.clock, self.sims, self.agents)
         self.period_s = 1.0 / sc.control.rate_hz
         self.next_tick_t = T0_S
 
@@ -69,8 +111,6 @@ class InProcFleet:
             self._state_bytes[vid] = data  # decoded when someone looks (snapshot), not 50-100 times a second
 
     # FleetIO
-    def now(self) -> float:
-        return self.clock.now()
 
     def advance(self, dt_s: float) -> None:
         end = self.clock.now() + dt_s
@@ -86,21 +126,7 @@ class InProcFleet:
             s.advance(end)
         self.clock.set(end)
 
-    def snapshot(self):
-        for vid, data in self._state_bytes.items():
-            self.states[vid] = msgpack.unpackb(data)
-        self._state_bytes.clear()
-        return dict(self.statuses), dict(self.states)
-
-    def send(self, cmd: str, **fields):
-        c = wire.Command(cmd, f"{cmd}-{len(self.statuses)}-{self.clock.now():.3f}", self.clock.now(), **fields)
-        self.resend(c)
-        return c
-
-    def resend(self, command) -> None:
-        data = wire.encode_command(command)
-        if self.recorder is not None:
-            self.recorder.write(f"formation/{self.sc.fleet}/cmd", data, self.clock.now())
+    def _publish_command(self, data: bytes) -> None:
         self.hub.publish_command(data)
 
     def problems(self) -> list[str]:
@@ -108,14 +134,31 @@ class InProcFleet:
                and not all(math.isfinite(x) for x in a.last_command.accel)]
         return [f"vehicle {bad[0]} computed a non-finite command"] if bad else []
 
+    def close(self) -> None:
+        for a in self.agents:
+            a.bus.close()
+
+
+def make_fleet(sc: Scenario, scenario_file: Path, recorder=None, workers: int = 1):
+    """The lockstep FleetIO: this process alone for workers = 1 (the original path), else K worker processes.
+    The caller closes it (`fleet.close()`), which for workers > 1 also waits for the processes to exit."""
+    if workers < 1:
+        raise ValueError(f"workers must be >= 1, got {workers}")
+    if workers == 1:
+        return InProcFleet(sc, scenario_file, recorder)
+    from launcher.inproc_workers import WorkerFleet
+
+    return WorkerFleet(sc, scenario_file, recorder, workers)
+
 
 def run_inproc(sc: Scenario, out: Path, opts, view) -> Timeline:
     from launcher.recorder import InProcessRecorder
 
     with InProcessRecorder(out / "log.mcap", out / "scenario.toml") as rec:
-        fleet = InProcFleet(sc, out / "scenario.toml", rec)
-        seq = Sequencer(sc, fleet, on_tick=view.update_fn(fleet), poll_s=0.1)
-        timeline = seq.run()
-        for a in fleet.agents:
-            a.bus.close()
+        fleet = make_fleet(sc, out / "scenario.toml", rec, getattr(opts, "workers", 1))
+        try:
+            seq = Sequencer(sc, fleet, on_tick=view.update_fn(fleet), poll_s=0.1)
+            timeline = seq.run()
+        finally:
+            fleet.close()  # workers > 1: no process outlives the run, whatever ended it
     return timeline

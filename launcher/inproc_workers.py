@@ -31,6 +31,7 @@ import multiprocessing as mp
 import os
 import signal
 import sys
+import time
 import traceback
 from pathlib import Path
 
@@ -46,6 +47,17 @@ from sim.autopilot import SimAutopilot
 
 VIRTUAL_COST = 0.2  # a virtual leader's tick against a simulated vehicle's (sim + agent): no physics, no MAVLink
 CLOSE_TIMEOUT_S = 2.0
+# Before blocking on its pipe, a side polls it this long: the other side answers within a round (~1-5 ms) and a
+# blocked process on an idle (virtual) CPU takes far longer than a poll to be woken up again.
+SPIN_S = float(os.environ.get("FORMATION_INPROC_SPIN_S", "0.003"))
+
+
+def _recv(conn, spin_s: float = SPIN_S):
+    if spin_s > 0.0 and not conn.poll(0):
+        end = time.perf_counter() + spin_s
+        while not conn.poll(0) and time.perf_counter() < end:
+            pass
+    return conn.recv()
 
 
 def partition(sc: Scenario, k: int) -> list[list[int]]:
@@ -154,7 +166,7 @@ def _worker_main(conn, others, sc, scenario_file, vids, t0, compiled, ppid) -> N
     conn.send(("ok",))
     while True:
         try:
-            msg = conn.recv()
+            msg = _recv(conn)
         except (EOFError, OSError):
             return
         if msg is None:
@@ -171,7 +183,7 @@ def _worker_main(conn, others, sc, scenario_file, vids, t0, compiled, ppid) -> N
 class WorkerFleet(LockstepIO):
     """FleetIO for the lockstep mode over K worker processes (see the module docstring)."""
 
-    def __init__(self, sc: Scenario, scenario_file: Path, recorder=None, workers: int = 2):
+    def __init__(self, sc: Scenario, scenario_file: Path, recorder=None, workers: int = 2, local: bool = True):
         self.sc = sc
         self.clock = ManualClock(T0_S)
         self.epoch = T0_S
@@ -183,30 +195,37 @@ class WorkerFleet(LockstepIO):
         self.next_tick_t = T0_S
         self.blocks = partition(sc, workers)
         self.workers = len(self.blocks)
-        owner = {vid: w for w, block in enumerate(self.blocks) for vid in block}
-        # Which vehicles' states each worker needs from the others: its vehicles' remote parents.
-        self._needs = [{e.parent for v in block for e in sc.parents(v)} - set(block) for block in self.blocks]
+        # Where each vehicle's states must go besides its own worker: the workers of its remote children.
+        needs = [{e.parent for v in block for e in sc.parents(v)} - set(block) for block in self.blocks]
+        self._dest = {v.id: [w for w in range(self.workers) if v.id in needs[w]] for v in sc.vehicles}
         self._keys: dict[str, tuple[int | None, bool]] = {}  # key -> (vid, is a state): parsed once
         self._inbound: list[list[tuple[int, bytes]]] = [[] for _ in self.blocks]
         self._commands: list[bytes] = []
         self._pending_end: float | None = None
         self._bad: list[int | None] = [None] * len(self.blocks)  # per worker, as of its last round
         self._dead: str | None = None
-        self._owner = owner
         ctx = mp.get_context("fork" if "fork" in mp.get_all_start_methods() else "spawn")
-        self.conns = []
-        self.procs = []
+        # Worker 0 runs in this process when `local` (the default): with K = 2 on two cores that is one
+        # process per core and one pipe round trip per tick instead of two, while the coordinator's own work
+        # (taps, sequencer) is small. The others are child processes: conns / procs by worker index.
+        self._local: _Shard | None = None
+        self.conns: dict[int, object] = {}
+        self.procs: dict[int, mp.process.BaseProcess] = {}
         try:
             for w, block in enumerate(self.blocks):
+                if w == 0 and local:
+                    continue
                 ours, theirs = ctx.Pipe()
                 p = ctx.Process(target=_worker_main, name=f"formation-inproc-worker-{w}", daemon=True,
-                                args=(theirs, list(self.conns) + [ours], sc, scenario_file, block, T0_S,
+                                args=(theirs, list(self.conns.values()) + [ours], sc, scenario_file, block, T0_S,
                                       kernel.COMPILED, os.getpid()))
                 p.start()
                 theirs.close()
-                self.conns.append(ours)
-                self.procs.append(p)
-            for w in range(self.workers):
+                self.conns[w] = ours
+                self.procs[w] = p
+            if local:  # after the forks: the children need no copy of it
+                self._local = _Shard(sc, scenario_file, self.blocks[0], T0_S)
+            for w in self.conns:
                 self._recv(w)  # "ok": every shard built (or a one-line error)
         except BaseException:
             self.close()
@@ -236,7 +255,7 @@ class WorkerFleet(LockstepIO):
 
     def _recv(self, w: int):
         try:
-            reply = self.conns[w].recv()
+            reply = _recv(self.conns[w])
         except (EOFError, OSError):
             self._lost(w)
             return None
@@ -249,20 +268,26 @@ class WorkerFleet(LockstepIO):
     def _round(self, t: float) -> None:
         commands, self._commands = self._commands, []
         pending, self._pending_end = self._pending_end, None
-        for w, conn in enumerate(self.conns):
-            inbound, self._inbound[w] = self._inbound[w], []
+        inbound = self._inbound
+        for w, conn in self.conns.items():  # the children first, so that they work while worker 0 does
+            msg, inbound[w] = (inbound[w], commands, pending, t), []
             try:
-                conn.send((inbound, commands, pending, t))
+                conn.send(msg)
             except (BrokenPipeError, OSError):
                 self._lost(w)
                 raise RunAborted(self._dead) from None
-        replies = [self._recv(w) for w in range(self.workers)]
+        replies = {}
+        if self._local is not None:
+            msg, inbound[0] = (inbound[0], commands, pending, t), []
+            replies[0] = self._local.round(*msg)
+        for w in self.conns:
+            replies[w] = self._recv(w)
         if self._dead is not None:
             raise RunAborted(self._dead)
         self.clock.set(t)
-        keys, needs, inbound = self._keys, self._needs, self._inbound
-        for w, (out, bad) in enumerate(replies):
-            self._bad[w] = bad
+        keys, dest = self._keys, self._dest
+        for w in range(self.workers):  # worker order = vehicle order: the recorder sees what K = 1 would
+            out, self._bad[w] = replies[w]
             for key, data in out:
                 kv = keys.get(key)
                 if kv is None:
@@ -270,9 +295,8 @@ class WorkerFleet(LockstepIO):
                 vid, is_state = kv
                 self._tap(key, vid, is_state, data)
                 if is_state:
-                    for w2 in range(self.workers):
-                        if w2 != w and vid in needs[w2]:
-                            inbound[w2].append((vid, data))
+                    for w2 in dest[vid]:
+                        inbound[w2].append((vid, data))
 
     def _tap(self, key: str, vid: int | None, is_state: bool, data: bytes) -> None:
         if self.recorder is not None:
@@ -288,12 +312,15 @@ class WorkerFleet(LockstepIO):
 
     def close(self) -> None:
         """Stop every worker and wait for it (terminate, then kill, the ones that do not stop)."""
-        for conn in self.conns:
+        for conn in self.conns.values():
             try:
                 conn.send(None)
             except (BrokenPipeError, OSError):
                 pass
-        for p in self.procs:
+        if self._local is not None:
+            self._local.close()
+            self._local = None
+        for p in self.procs.values():
             p.join(CLOSE_TIMEOUT_S)
             if p.is_alive():
                 p.terminate()
@@ -301,9 +328,9 @@ class WorkerFleet(LockstepIO):
             if p.is_alive():
                 p.kill()
                 p.join()
-        for conn in self.conns:
+        for conn in self.conns.values():
             conn.close()
-        self.conns, self.procs = [], []
+        self.conns, self.procs = {}, {}
 
     def __enter__(self):
         return self
@@ -331,7 +358,7 @@ class WorkerFleet(LockstepIO):
 
     def problems(self) -> list[str]:
         if self._dead is None:
-            for w, p in enumerate(self.procs):
+            for w, p in self.procs.items():
                 if not p.is_alive():
                     self._lost(w)
                     break

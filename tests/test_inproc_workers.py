@@ -144,12 +144,12 @@ def test_a_killed_worker_is_a_one_line_run_aborted(six):
 def test_workers_exit_when_the_coordinator_is_killed(six):
     code = ("import sys, os, time; from pathlib import Path; from agent.scenario import load_scenario; "
             "from launcher.inproc import make_fleet; p = Path(sys.argv[1]); "
-            "f = make_fleet(load_scenario(p), p, None, 2); "
-            "print(' '.join(str(x.pid) for x in f.procs), flush=True); time.sleep(60)")
+            "f = make_fleet(load_scenario(p), p, None, 3); "
+            "print(' '.join(str(x.pid) for x in f.procs.values()), flush=True); time.sleep(60)")
     proc = subprocess.Popen([sys.executable, "-c", code, str(six)], cwd=ROOT, stdout=subprocess.PIPE, text=True)
     try:
         pids = [int(x) for x in proc.stdout.readline().split()]
-        assert len(pids) == 2 and all(alive(p) for p in pids)
+        assert len(pids) == 2 and all(alive(p) for p in pids)  # workers 1 and 2 (0 runs in the coordinator)
         proc.kill()
         proc.wait(10)
         deadline = time.monotonic() + 10

@@ -18,10 +18,11 @@ def _run(*args: str, timeout: float = 60.0) -> dict:
     return json.loads(out.stdout.strip().splitlines()[-1])
 
 
-def test_inproc_shape():
-    r = _run("bench.inproc", "--vehicles", "2", "--duration", "1", "--no-numba")
-    assert set(r) >= {"vehicles", "sim_seconds", "wall_seconds", "realtime_factor", "kernel"}
-    assert r["vehicles"] == 2 and r["kernel"] == "python" and r["sim_seconds"] > 1.0
+@pytest.mark.parametrize("workers", [1, 2])
+def test_inproc_shape(workers):
+    r = _run("bench.inproc", "--vehicles", "2", "--duration", "1", "--no-numba", "--workers", str(workers))
+    assert set(r) >= {"vehicles", "sim_seconds", "wall_seconds", "realtime_factor", "kernel", "workers"}
+    assert r["vehicles"] == 2 and r["kernel"] == "python" and r["sim_seconds"] > 1.0 and r["workers"] == workers
 
 
 def test_agent_shape():

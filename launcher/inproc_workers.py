@@ -1,13 +1,16 @@
-"""The lockstep fleet split over K worker processes (`formation launch --inproc --workers K`).
+"""The lockstep fleet split over K workers (`formation launch --inproc --workers K`).
 
 Each worker owns a contiguous block of vehicle ids (balanced by cost: a simulated vehicle counts 1, a virtual
 leader, which has no simulator, much less) with their `SimAutopilot`s, `Agent`s, memory MAVLink pipes and a
-local `MemoryHub`; the coordinator (`WorkerFleet`, this process) keeps the run clock, the Sequencer, the
-recorder and the snapshot. Per control tick there is one round trip per worker: the coordinator sends
-"advance to t" with the states that other workers' vehicles published in the previous round (only those a
-local vehicle subscribes to) and any operator commands; the worker does exactly what `InProcFleet.advance`
-does for its vehicles (sims to t, then agents tick at t) and returns what its vehicles published, as a small
-list of (key, bytes).
+local `MemoryHub`. The coordinator (`WorkerFleet`) keeps the run clock, the Sequencer, the recorder and the
+snapshot, and runs worker 0 itself (on two cores, K = 2 is then one busy process per core and one pipe round
+trip per tick); workers 1..K-1 are child processes. Per control tick there is one round trip per child: the
+coordinator sends "advance to t" with the states that other workers' vehicles published in the previous round
+(only those a local vehicle subscribes to) and any operator commands; the worker does exactly what
+`InProcFleet.advance` does for its vehicles (sims to t, then agents tick at t) and returns what its vehicles
+published, as a small list of (key, bytes). Each side polls its pipe for a few ms before blocking on it
+(FORMATION_INPROC_SPIN_S, default 0.003; 0 = block at once): waking a blocked process on an idle virtual CPU
+costs more than a round of 16 vehicles' work.
 
 The one difference from one process: a state crosses workers one round late. Inside a worker (and with
 K = 1) a state is in its children's inboxes as soon as it is published, so a child that ticks after its
@@ -17,7 +20,8 @@ The controller sees that as one period of extra transport delay on those edges, 
 real network adds; the results differ from K = 1 by millimetres, not in kind.
 
 Deterministic: the workers' inputs are a pure function of the previous round's outputs, merged in worker
-order (= vehicle order, since the blocks are contiguous), so the same scenario and K give identical runs.
+order (= vehicle order, since the blocks are contiguous), so the same scenario and K give identical runs,
+whichever process runs worker 0 (`local=False` puts it in a child too).
 
 Workers are daemon processes forked from this one (they inherit the compiled simulator kernel); each exits
 when its pipe reaches EOF (coordinator closed or died), on `close()`, and, on Linux, when the coordinator dies

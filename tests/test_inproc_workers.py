@@ -73,11 +73,11 @@ class Rec:
         self.rows.append((key, m, t))
 
 
-def fly(path: Path, workers: int):
+def fly(path: Path, workers: int, local: bool = True):
     """Fly the scenario; return (recorder rows, positions at the end of the formation phase, formation error)."""
     sc = load_scenario(path)
     rec = Rec()
-    fleet = make_fleet(sc, path, rec, workers)
+    fleet = make_fleet(sc, path, rec, workers) if local else WorkerFleet(sc, path, rec, workers, local=False)
     assert isinstance(fleet, InProcFleet if workers == 1 else WorkerFleet)
     end = {}
 
@@ -114,12 +114,25 @@ def test_partition_is_contiguous_and_balanced(six):
 def test_two_workers_are_deterministic_and_agree_with_one_process(six):
     rows1, p1, fe1 = fly(six, 1)
     rows2, p2, fe2 = fly(six, 2)
-    rows2b, p2b, _ = fly(six, 2)
-    assert rows2 == rows2b and p2 == p2b  # run to run: identical, every sample
+    rows2b, p2b, _ = fly(six, 2, local=False)
+    assert rows2 == rows2b and p2 == p2b  # run to run, worker 0 here or in a child: identical, every sample
     assert fe1 < 0.1 and fe2 < 0.1, (fe1, fe2)
     assert [r[0] for r in rows1] == [r[0] for r in rows2]  # the same samples in the same order
     for vid in p1:
         assert math.dist(p1[vid], p2[vid]) < 0.03, (vid, p1[vid], p2[vid])
+
+
+def test_three_workers_route_a_state_to_two_others(six):
+    sc = load_scenario(six)
+    fleet = WorkerFleet(sc, six, None, 3)
+    try:
+        assert fleet.blocks == [[1, 2], [3, 4], [5, 6]] and fleet._dest[2] == [1, 2]  # 2 is a parent of 3, 4, 5
+    finally:
+        fleet.close()
+    _, p1, fe1 = fly(six, 1)
+    _, p3, fe3 = fly(six, 3)
+    assert fe3 < 0.1, fe3
+    assert all(math.dist(p1[v], p3[v]) < 0.03 for v in p1), (p1, p3)
 
 
 def test_a_killed_worker_is_a_one_line_run_aborted(six):

@@ -43,7 +43,7 @@ def cmd_launch(args) -> int:
         return _fail("--workers splits the lockstep run (--inproc) over processes; add --inproc")
     kw = dict(scenario=args.scenario, out=args.out, speed=args.speed, inproc=args.inproc, overrides=tuple(args.set),
               force=args.force, overwrite=args.overwrite, port_offset=args.port_offset, quiet=args.quiet,
-              secure=args.secure)
+              secure=args.secure, router=args.router)
     if args.inproc:
         from launcher.inproc import InProcLaunchOptions
 
@@ -127,6 +127,8 @@ def build_parser() -> argparse.ArgumentParser:
     la.add_argument("--quiet", action="store_true", help="no live view")
     la.add_argument("--secure", metavar="KEYS_DIR", help="mTLS + access control through a fleet router, with the "
                     "keys of `formation keys` (docs/SECURITY.md)")
+    la.add_argument("--router", action="store_true", help="run one local Zenoh router and make every process its "
+                    "client (N links instead of a peer mesh: use it beyond ~16 vehicles, docs/PERFORMANCE.md)")
     la.set_defaults(func=cmd_launch)
     cm = sub.add_parser("cmd", help="broadcast an operator command to a fleet and report who acknowledged")
     cm.add_argument("command", choices=("takeoff", "start", "land", "hold", "goto"))

@@ -25,6 +25,7 @@ from launcher.supervise import Supervisor, tail
 AGENT_PORT_BASE = 14540  # PX4 SITL convention: the offboard client of instance n listens on 14540 + n
 SIM_PORT_BASE = 14580  # ... and PX4 instance n binds 14580 + n
 MAX_ID = 250
+ROUTER_PORT = 7447  # --router: Zenoh's default router port (+ --port-offset)
 
 
 def mavlink_ports(vid: int, max_vid: int, offset: int = 0) -> tuple[int, int]:
@@ -47,6 +48,7 @@ class LaunchOptions:
     port_offset: int = 0  # shifts every MAVLink port (two runs side by side)
     quiet: bool = False
     secure: str | None = None  # fleet keys folder: mTLS + access control through a fleet router
+    router: bool = False  # every session a client of one local `formation router` instead of a peer mesh
     extra_agent_args: tuple[str, ...] = field(default_factory=tuple)
 
 
@@ -58,6 +60,14 @@ def prepare(opts: LaunchOptions) -> tuple[Scenario, Path]:
     """Validate, check convergence, create DIR and write DIR/scenario.toml. Nothing is started or overwritten
     when this fails."""
     raw = load_raw(opts.scenario, opts.overrides)
+    if opts.router:
+        if opts.secure:
+            raise LaunchError("--router with --secure: a secure run already goes through its fleet router")
+        if opts.inproc:
+            raise LaunchError("--router is for the multi-process run; --inproc has no network")
+        # The run folder's scenario.toml then says how this run was wired.
+        raw = {**raw, "network": {"mode": "client", "listen": [], "connect": [router_endpoint(opts)],
+                                  "multicast": False}}
     sc = build_scenario(raw, opts.scenario)
     _check_sim_sections(raw, opts.scenario, sc)
     result = analyse(sc)
@@ -73,6 +83,11 @@ def prepare(opts: LaunchOptions) -> tuple[Scenario, Path]:
     out.mkdir(parents=True, exist_ok=True)
     (out / "scenario.toml").write_text(tomli_w.dumps(raw), encoding="utf-8")
     return sc, out
+
+
+def router_endpoint(opts: LaunchOptions) -> str:
+    """Where `--router` runs the fleet's router: Zenoh's usual port, moved with --port-offset."""
+    return f"tcp/127.0.0.1:{ROUTER_PORT + opts.port_offset}"
 
 
 def _check_sim_sections(raw: dict, source: str, sc: Scenario) -> None:
@@ -120,8 +135,13 @@ class MultiProcessFleet:
         return ["--zenoh", str(path)]
 
     def _start_router(self, py: str, env: dict) -> None:
-        """Secure runs go through one fleet router that holds the access-control policy (docs/SECURITY.md)."""
-        child = self.sup.spawn("router", [py, "-m", "launcher.secure", "router", str(self.secure["router"])], env)
+        """Secure runs go through one fleet router that holds the access-control policy (docs/SECURITY.md);
+        `--router` runs a plain one: N client links instead of a mesh of N(N-1)/2 (docs/PERFORMANCE.md)."""
+        if self.secure is not None:
+            argv = [py, "-m", "launcher.secure", "router", str(self.secure["router"])]
+        else:
+            argv = [py, "-m", "launcher.cli", "router", "--listen", router_endpoint(self.opts)]
+        child = self.sup.spawn("router", argv, env)
         self.children_by_role["router"].append(child)
         deadline = time.monotonic() + 10.0
         while time.monotonic() < deadline:
@@ -144,6 +164,8 @@ class MultiProcessFleet:
             self._start_router(py, env)
             self.operator = Operator(self.sc.fleet, self.clock, zenoh_file=str(self.secure["operator"]))
         else:
+            if self.opts.router:
+                self._start_router(py, env)
             self.operator = Operator(self.sc.fleet, self.clock, self.sc.network)
         self.children_by_role["recorder"].append(self.sup.spawn(
             "recorder", [py, "-m", "launcher.recorder", "--fleet", self.sc.fleet, "--out",

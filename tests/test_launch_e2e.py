@@ -89,3 +89,30 @@ def test_secure_launch_without_keys_is_refused_before_anything_starts(tmp_path):
     r = launch(out, "--secure", tmp_path / "missing")
     assert r.returncode == 2 and len(r.stderr.strip().splitlines()) == 1 and "keys missing" in r.stderr
     assert not (out / "log.mcap").exists() and not (out / "logs").exists()
+
+
+@pytest.mark.slow
+def test_router_launch_flies_with_every_session_a_client_of_one_router(tmp_path):
+    out = tmp_path / "rt"
+    marker = str(out / "scenario.toml")
+    try:
+        r = launch(out, "--speed", "3", "--port-offset", "270", "--router")
+        assert r.returncode == 0, r.stderr
+        rep = json.loads((out / "report.json").read_text())
+        assert rep["formation_error_m"]["final"] < 0.10 and rep["comms"]["rejected"] == 0
+        import tomllib
+
+        net = tomllib.loads((out / "scenario.toml").read_text())["network"]  # the run folder says how it was wired
+        assert net == {"mode": "client", "listen": [], "connect": ["tcp/127.0.0.1:7717"], "multicast": False}
+        assert "router ready tcp/127.0.0.1:7717" in (out / "logs" / "router.log").read_text()
+        assert pids_with(marker) == []
+    finally:
+        kill_all(marker)
+
+
+@pytest.mark.parametrize("extra", [["--inproc"], ["--secure", "keys"]])
+def test_router_with_inproc_or_secure_is_refused_in_one_line(tmp_path, extra):
+    out = tmp_path / "no"
+    r = launch(out, "--router", *extra)
+    assert r.returncode == 2 and len(r.stderr.strip().splitlines()) == 1 and "--router" in r.stderr
+    assert not (out / "logs").exists()

@@ -35,6 +35,13 @@ from sim.position_control import (
 from sim.rate_control import RateController, RateGains
 from sim.telemetry import Telemetry
 
+_PN, _PE, _PD, _VN, _VE, _VD = kernel.PN, kernel.PE, kernel.PD, kernel.VN, kernel.VE, kernel.VD
+_QW, _QX, _QY, _QZ, _ON_GROUND = kernel.QW, kernel.QX, kernel.QY, kernel.QZ, kernel.ON_GROUND
+_ACC_N, _ACC_E, _ACC_D = kernel.ACC_N, kernel.ACC_E, kernel.ACC_D
+_U_QW, _U_QX, _U_QY, _U_QZ, _U_THRUST = kernel.U_QW, kernel.U_QX, kernel.U_QY, kernel.U_QZ, kernel.U_THRUST
+_U_YAWFF, _U_DIRECT, _U_LANDED = kernel.U_YAWFF, kernel.U_DIRECT, kernel.U_LANDED
+_U_RSPX, _U_RSPY, _U_RSPZ = kernel.U_RSPX, kernel.U_RSPY, kernel.U_RSPZ
+
 
 @dataclass(frozen=True)
 class Truth:
@@ -99,19 +106,25 @@ class SimAutopilot:
         """Physics time (run clock seconds)."""
         return self.t0_s + self.step_index * self.dt
 
-    def advance(self, t_s: float) -> None:
-        """Handle pending MAVLink input, then simulate up to run time t_s."""
-        for link in self.links:
-            for msg in link.receive():
-                self.telemetry.handle(link, msg)
+    def advance(self, t_s: float, receive: bool = True) -> None:
+        """Handle pending MAVLink input, then simulate up to run time t_s.
+
+        receive=False skips reading the transports: for a caller that knows nothing is pending (the
+        real-time loop after select() timed out; what arrives meanwhile wakes the next select at once)."""
+        if receive:
+            handle = self.telemetry.handle
+            for link in self.links:
+                for msg in link.receive():
+                    handle(link, msg)
         last = math.floor((t_s - self.t0_s) / self.dt + 1e-9)
+        k = self.step_index
+        if k >= last:
+            return  # woken early (a datagram right after a step): nothing to simulate
         plant = self.plant
-        rate = self.rate
         dt = self.dt
         n_att, n_pos = self.n_att, self.n_pos
         u = self._u
         inner = kernel.inner
-        k = self.step_index
         while k < last:
             if k % n_pos == 0:
                 self.step_index = k
@@ -127,16 +140,16 @@ class SimAutopilot:
             # Motors on: every step up to the next outer tick in one kernel call (attitude loop every n_att
             # steps, rate loop and physics every step); the outer loop's targets are constant meanwhile.
             q = self.q_sp
-            u[kernel.U_QW], u[kernel.U_QX], u[kernel.U_QY], u[kernel.U_QZ] = q[0], q[1], q[2], q[3]
-            u[kernel.U_THRUST] = self.thrust_sp
-            u[kernel.U_YAWFF] = self.yaw_rate_ff
-            u[kernel.U_DIRECT] = 0.0 if self.rates_direct is None else 1.0
-            u[kernel.U_LANDED] = 1.0 if self.commander.landed else 0.0
+            u[_U_QW], u[_U_QX], u[_U_QY], u[_U_QZ] = q[0], q[1], q[2], q[3]
+            u[_U_THRUST] = self.thrust_sp
+            u[_U_YAWFF] = self.yaw_rate_ff
+            u[_U_DIRECT] = 0.0 if self.rates_direct is None else 1.0
+            u[_U_LANDED] = 1.0 if self.commander.landed else 0.0
             rsp = self.rsp
-            u[kernel.U_RSPX], u[kernel.U_RSPY], u[kernel.U_RSPZ] = rsp[0], rsp[1], rsp[2]
-            k = inner(plant.x, plant.params, rate.x, rate.params, self.att.params, u, k,
+            u[_U_RSPX], u[_U_RSPY], u[_U_RSPZ] = rsp[0], rsp[1], rsp[2]
+            k = inner(plant.x, plant.params, self.rate.x, self.rate.params, self.att.params, u, k,
                       min(last, (k // n_pos + 1) * n_pos), n_att, dt)
-            self.rsp = (float(u[kernel.U_RSPX]), float(u[kernel.U_RSPY]), float(u[kernel.U_RSPZ]))
+            self.rsp = (float(u[_U_RSPX]), float(u[_U_RSPY]), float(u[_U_RSPZ]))
         self.step_index = k
 
     @property
@@ -197,19 +210,24 @@ class SimAutopilot:
     def _outer(self) -> None:
         t = self.t_s
         com = self.commander
-        pos = self.local_position()
-        yaw = self.yaw()
-        com.tick(t, pos, yaw, self.plant.on_ground)
-        self.telemetry.flush_statustext()
+        # One read of the state for the whole tick (the commander, the controller and the telemetry all see
+        # the same physics instant): the same values local_position(), yaw() and the plant's views give.
+        s = self.plant.snapshot()
+        o = self.origin_ned
+        pos = (s[_PN] - o[0], s[_PE] - o[1], s[_PD] - o[2])
+        qw, qx, qy, qz = s[_QW], s[_QX], s[_QY], s[_QZ]
+        yaw = math.atan2(2.0 * (qw * qz + qx * qy), 1.0 - 2.0 * (qy * qy + qz * qz))
+        com.tick(t, pos, yaw, s[_ON_GROUND] != 0.0)
+        if com.messages:
+            self.telemetry.flush_statustext()
         req = com.request(pos, yaw, self.dt_pos)
         self.rates_direct = None
         self.yaw_rate_ff = 0.0
-        if req.kind in ("off", "idle"):
-            self.motors_on = False
-            self.thrust_sp = 0.0
-            self.rate.reset()
-            self.pos.reset()
-        elif req.kind == "attitude":
+        kind = req.kind
+        if kind == "local":
+            self.motors_on = True
+            self._local(req, pos, s, yaw)
+        elif kind == "attitude":
             self.motors_on = True
             sp = req.att
             self.thrust_sp = sp.thrust
@@ -221,27 +239,29 @@ class SimAutopilot:
                 self.q_sp = sp.q
                 if sp.body_rates is not None:
                     self.yaw_rate_ff = sp.body_rates[2]
-        else:
-            self.motors_on = True
-            self._local(req, pos)
-        self.telemetry.tick(t)
+        else:  # "off", "idle"
+            self.motors_on = False
+            self.thrust_sp = 0.0
+            self.rate.reset()
+            self.pos.reset()
+        self.telemetry.tick(t, s)
 
-    def _local(self, req, pos) -> None:
-        p = self.plant
-        vel = (p.vn, p.ve, p.vd)
-        acc_meas = (p.acc_n, p.acc_e, p.acc_d)
-        acc = self.pos.update(pos, vel, acc_meas, req.pos, req.vel, req.acc, self.dt_pos,
-                              saturated=self.thrust_limited, vel_limits=req.vel_limits)
-        use_hte = self.params.get("MPC_USE_HTE") != 0
+    def _local(self, req, pos, s, yaw_now: float) -> None:
+        """Position / velocity / acceleration cascade; `s` is this tick's state snapshot, yaw_now its heading."""
+        acc = self.pos.update(pos, (s[_VN], s[_VE], s[_VD]), (s[_ACC_N], s[_ACC_E], s[_ACC_D]), req.pos, req.vel,
+                              req.acc, self.dt_pos, saturated=self.thrust_limited, vel_limits=req.vel_limits)
+        values = self.params.values  # (type, value) by name; read every tick, PARAM_SET may change them
+        use_hte = values["MPC_USE_HTE"][1] != 0
         if use_hte and not self.commander.landed:
             # Measured: the vertical share of the collective actually commanded, and the acceleration.
-            r22 = 1.0 - 2.0 * (p.qx * p.qx + p.qy * p.qy)
-            self.hte.update(self.thrust_sp * r22, p.acc_d, self.dt_pos)
-        hover = self.hte.hover if use_hte else self.params.get("MPC_THR_HOVER")
-        tilt = math.radians(self.params.get("MPC_TILTMAX_AIR"))
+            qx, qy = s[_QX], s[_QY]
+            r22 = 1.0 - 2.0 * (qx * qx + qy * qy)
+            self.hte.update(self.thrust_sp * r22, s[_ACC_D], self.dt_pos)
+        hover = self.hte.hover if use_hte else values["MPC_THR_HOVER"][1]
+        tilt = math.radians(values["MPC_TILTMAX_AIR"][1])
         (tx, ty, tz), self.thrust_limited = thrust_from_accel(acc[0], acc[1], acc[2], hover, tilt,
                                                               self.pos_gains)
-        yaw = req.yaw if req.yaw == req.yaw else self.yaw()
+        yaw = req.yaw if req.yaw == req.yaw else yaw_now
         self.q_sp, self.thrust_sp = attitude_from_thrust(tx, ty, tz, yaw)
         if req.yaw_rate == req.yaw_rate:
             self.yaw_rate_ff = req.yaw_rate

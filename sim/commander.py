@@ -10,10 +10,12 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from typing import NamedTuple
 
 from sim.setpoints import AttitudeSetpoint, LocalSetpoint
 
 NAN = float("nan")
+_NAN3 = (NAN, NAN, NAN)
 
 MAIN_MANUAL, MAIN_ALTCTL, MAIN_POSCTL, MAIN_AUTO, MAIN_ACRO, MAIN_OFFBOARD, MAIN_STABILIZED = 1, 2, 3, 4, 5, 6, 7
 SUB_READY, SUB_TAKEOFF, SUB_LOITER, SUB_MISSION, SUB_RTL, SUB_LAND = 1, 2, 3, 4, 5, 6
@@ -51,21 +53,25 @@ class Params:
     land_speed_m_s: float = 0.7  # MPC_LAND_SPEED
 
 
-@dataclass(frozen=True)
-class Request:
+class Request(NamedTuple):
     """What the flight controller should do this tick.
 
     kind: "off" (disarmed), "idle" (armed on the ground, motors at zero thrust), "attitude" (q, thrust
-    or body rates), "local" (position/velocity/acceleration cascade)."""
+    or body rates), "local" (position/velocity/acceleration cascade). Built every outer tick: a named
+    tuple, immutable like the frozen dataclass it was and half the construction cost."""
 
     kind: str
     att: AttitudeSetpoint | None = None
-    pos: tuple[float, float, float] = (NAN, NAN, NAN)
-    vel: tuple[float, float, float] = (NAN, NAN, NAN)
-    acc: tuple[float, float, float] = (NAN, NAN, NAN)
+    pos: tuple[float, float, float] = _NAN3
+    vel: tuple[float, float, float] = _NAN3
+    acc: tuple[float, float, float] = _NAN3
     yaw: float = NAN
     yaw_rate: float = NAN
     vel_limits: tuple[float, float, float] | None = None
+
+
+_OFF = Request("off")
+_IDLE = Request("idle")
 
 
 class Commander:
@@ -195,7 +201,7 @@ class Commander:
     def request(self, pos, yaw, dt_s: float = 0.0) -> Request:
         """Control request for the next outer-loop period of dt_s seconds."""
         if not self.armed:
-            return Request("off")
+            return _OFF
         mode = self.mode
         if mode == OFFBOARD:
             sp = self.last_setpoint
@@ -211,14 +217,14 @@ class Commander:
                         self.hold_yaw = math.atan2(math.sin(y), math.cos(y))
                     yaw_sp = self.hold_yaw
                 return Request("local", pos=sp.pos, vel=sp.vel, acc=sp.acc, yaw=yaw_sp, yaw_rate=sp.yaw_rate)
-            return Request("idle")
+            return _IDLE
         if mode == TAKEOFF:
             if self.landed and self.takeoff_target[2] != self.takeoff_target[2]:
-                return Request("idle")
+                return _IDLE
             up = self.p.takeoff_speed_m_s
             return Request("local", pos=self.takeoff_target, yaw=self.hold_yaw, vel_limits=(5.0, up, up))
         if self.landed:
-            return Request("idle")
+            return _IDLE
         if mode == LAND:
             return Request("local", pos=(self.hold_pos[0], self.hold_pos[1], NAN),
                            vel=(NAN, NAN, self.p.land_speed_m_s), yaw=self.hold_yaw)

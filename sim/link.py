@@ -8,6 +8,8 @@ start-up and drags in numpy.
 
 from __future__ import annotations
 
+import math
+import operator
 import struct
 
 from pymavlink.dialects.v20 import common as mavlink
@@ -15,6 +17,7 @@ from pymavlink.dialects.v20 import common as mavlink
 _MCRF4XX = getattr(mavlink, "mcrf4xx", None)  # pymavlink's C CRC (fastcrc), None without it
 _HEADER = struct.Struct("<BBBBBBBHB")
 _CRC = struct.Struct("<H")
+_BYTE = [bytes((i,)) for i in range(256)]  # crc_extra as the one byte the CRC takes
 _V2_OVERHEAD = mavlink.HEADER_LEN_V2 + 2  # header + CRC, no signature
 
 # The receive fast path (`_decode_fast`): messages that arrive at the control rate. Per id: the pymavlink
@@ -28,7 +31,7 @@ def _fast_spec(cls):
     assert "s" not in cls.unpacker.format  # char fields would need pymavlink's NUL stripping
     lengths = cls.lengths
     fields = tuple((sum(lengths[:o]), lengths[o]) for o in cls.orders)
-    return cls, bytes((cls.crc_extra,)), bytes(cls.unpacker.size), cls.unpacker, fields
+    return cls, _BYTE[cls.crc_extra], bytes(cls.unpacker.size), cls.unpacker, fields
 
 
 _FAST_RX = {mid: _fast_spec(mavlink.mavlink_map[mid]) for mid in _FAST_RX_IDS}
@@ -79,6 +82,28 @@ DEFAULT_RATES_HZ = {
 STREAMABLE = set(DEFAULT_RATES_HZ)
 
 
+def payload_packer(cls):
+    """fields -> payload: a message's field values in the order of cls.fieldnames (pymavlink's constructor and
+    encode arguments, arrays as sequences) packed in wire order, as cls(*fields).pack would before framing."""
+    pack = cls.unpacker.pack
+    index = {name: i for i, name in enumerate(cls.fieldnames)}
+    plan = [(index[name], n) for name, n in zip(cls.ordered_fieldnames, cls.array_lengths, strict=True)]
+    if len(plan) > 1 and all(n == 0 for _, n in plan):
+        get = operator.itemgetter(*(i for i, _ in plan))  # a tuple of the fields in wire order, in C
+        return lambda fields: pack(*get(fields))
+
+    def pack_arrays(fields):
+        flat = []
+        for i, n in plan:
+            if n:
+                flat.extend(fields[i][:n])
+            else:
+                flat.append(fields[i])
+        return pack(*flat)
+
+    return pack_arrays
+
+
 class Link:
     def __init__(self, transport, system_id: int, component_id: int = 1, telemetry_rate_hz: float = 50.0):
         self.transport = transport
@@ -90,6 +115,7 @@ class Link:
         self.default_interval_s = {mid: 1.0 / hz for mid, hz in rates.items()}
         self.interval_s: dict[int, float] = dict(self.default_interval_s)
         self.next_due_s: dict[int, float] = {}
+        self._next_any_s = -math.inf  # earliest next_due_s of an enabled stream: `due` is empty before it
         self.sent = 0
         self.received = 0
         self.bad = 0
@@ -113,10 +139,9 @@ class Link:
         object: the telemetry hot path (LOCAL_POSITION_NED, ATTITUDE_QUATERNION at the control rate)."""
         mav = self.mav
         payload = payload.rstrip(b"\0") or payload[:1]
-        header = _HEADER.pack(253, len(payload), 0, 0, mav.seq, mav.srcSystem, mav.srcComponent, msg_id & 0xFFFF,
-                              msg_id >> 16)
-        body = header + payload
-        crc = _MCRF4XX(bytes((crc_extra,)), _MCRF4XX(body[1:], 0xFFFF))
+        body = _HEADER.pack(253, len(payload), 0, 0, mav.seq, mav.srcSystem, mav.srcComponent, msg_id & 0xFFFF,
+                            msg_id >> 16) + payload
+        crc = _MCRF4XX(_BYTE[crc_extra], _MCRF4XX(body[1:], 0xFFFF))
         mav.seq = (mav.seq + 1) & 0xFF
         self.transport.send(body + _CRC.pack(crc))
         self.sent += 1
@@ -157,12 +182,16 @@ class Link:
         else:
             self.interval_s[msg_id] = max(interval_us * 1e-6, 1e-3)
         self.next_due_s.pop(msg_id, None)
+        self._next_any_s = -math.inf
         return True
 
     def due(self, now_s: float) -> list[int]:
         """Stream ids due at now_s; schedules the next send on a fixed grid (no drift, no bursts)."""
+        if now_s < self._next_any_s:
+            return []  # half the outer ticks at 50 Hz telemetry: skip the walk over every stream
         out = []
         nd = self.next_due_s
+        first = math.inf
         for mid, period in self.interval_s.items():
             if period <= 0.0:
                 continue
@@ -171,4 +200,7 @@ class Link:
                 out.append(mid)
                 t = now_s + period if t is None or now_s - t > period else t + period
                 nd[mid] = t
+            if t < first:
+                first = t
+        self._next_any_s = first
         return out

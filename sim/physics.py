@@ -93,6 +93,13 @@ class QuadPlant:
     def step(self, c1: float, c2: float, c3: float, c4: float, dt: float) -> None:
         K.plant_step(self.x, self.params, c1, c2, c3, c4, dt)
 
+    def snapshot(self) -> list[float]:
+        """The state vector as Python floats, indexed by sim.kernel's constants: what the outer loop and the
+        telemetry read once per tick instead of a dozen attribute views. The live list with the plain-Python
+        kernel (valid until the next step), a copy of the float64 array when compiled."""
+        x = self.x
+        return x if type(x) is list else x.tolist()
+
 
 def _view(i: int, doc: str):
     def get(self) -> float:

@@ -113,6 +113,19 @@ def _q_from_columns(c0, c1, c2):
     return ((r10 - r01) / s, (r02 + r20) / s, (r12 + r21) / s, 0.25 * s)
 
 
+def _vel_axis(ff, v_sp, v, integ, kp, ki, kd, acc_meas, lim, dt, saturated):
+    """One axis of the velocity PID: (acceleration setpoint, new integrator). A NaN v_sp is not controlled:
+    the feed-forward alone, integrator reset."""
+    ff = ff if ff == ff else 0.0
+    if v_sp != v_sp:
+        return ff, 0.0
+    e = v_sp - v
+    acc = ff + kp * e + integ - kd * acc_meas
+    if not saturated:
+        integ = max(-lim, min(lim, integ + ki * e * dt))
+    return acc, integ
+
+
 class PositionController:
     """Per-axis NaN-aware cascade. `update` returns the acceleration setpoint (NED, m/s^2)."""
 
@@ -125,39 +138,35 @@ class PositionController:
 
     def update(self, pos, vel, acc_meas, pos_sp, vel_sp, acc_ff, dt, saturated=False,
                vel_limits=None):
+        # Per axis (north, east, down) without index lists and temporary lists: it runs every outer tick.
+        # The same arithmetic in the same order as the loop it replaces (bit-identical results).
         g = self.g
-        kp = (g.xy_p, g.xy_p, g.z_p)
-        kv = (g.xy_vel_p, g.xy_vel_p, g.z_vel_p)
-        ki = (g.xy_vel_i, g.xy_vel_i, g.z_vel_i)
-        kd = (g.xy_vel_d, g.xy_vel_d, g.z_vel_d)
         xy_max, up_max, dn_max = vel_limits or (g.xy_vel_max_m_s, g.z_vel_max_up_m_s, g.z_vel_max_dn_m_s)
-        vsp = []
-        for i in range(3):
-            v = vel_sp[i]
-            if pos_sp[i] == pos_sp[i]:  # not NaN
-                v = (0.0 if v != v else v) + kp[i] * (pos_sp[i] - pos[i])
-            vsp.append(v)
+        vn, ve, vd = vel_sp
+        p = pos_sp[0]
+        if p == p:  # not NaN
+            vn = (0.0 if vn != vn else vn) + g.xy_p * (p - pos[0])
+        p = pos_sp[1]
+        if p == p:
+            ve = (0.0 if ve != ve else ve) + g.xy_p * (p - pos[1])
+        p = pos_sp[2]
+        if p == p:
+            vd = (0.0 if vd != vd else vd) + g.z_p * (p - pos[2])
         # Velocity limits: horizontal norm, vertical up/down separately.
-        if vsp[0] == vsp[0] and vsp[1] == vsp[1]:
-            h = math.hypot(vsp[0], vsp[1])
+        if vn == vn and ve == ve:
+            h = math.hypot(vn, ve)
             if h > xy_max:
-                vsp[0], vsp[1] = vsp[0] * xy_max / h, vsp[1] * xy_max / h
-        if vsp[2] == vsp[2]:
-            vsp[2] = max(-up_max, min(dn_max, vsp[2]))
-        ints = [self.int_n, self.int_e, self.int_d]
-        acc = []
-        for i in range(3):
-            ff = acc_ff[i] if acc_ff[i] == acc_ff[i] else 0.0
-            if vsp[i] == vsp[i]:
-                e = vsp[i] - vel[i]
-                acc.append(ff + kv[i] * e + ints[i] - kd[i] * acc_meas[i])
-                if not saturated:
-                    ints[i] = max(-g.int_limit_m_s2, min(g.int_limit_m_s2, ints[i] + ki[i] * e * dt))
-            else:
-                acc.append(ff)
-                ints[i] = 0.0
-        self.int_n, self.int_e, self.int_d = ints
-        return acc
+                vn, ve = vn * xy_max / h, ve * xy_max / h
+        if vd == vd:
+            vd = max(-up_max, min(dn_max, vd))
+        lim = g.int_limit_m_s2
+        an, self.int_n = _vel_axis(acc_ff[0], vn, vel[0], self.int_n, g.xy_vel_p, g.xy_vel_i, g.xy_vel_d,
+                                   acc_meas[0], lim, dt, saturated)
+        ae, self.int_e = _vel_axis(acc_ff[1], ve, vel[1], self.int_e, g.xy_vel_p, g.xy_vel_i, g.xy_vel_d,
+                                   acc_meas[1], lim, dt, saturated)
+        ad, self.int_d = _vel_axis(acc_ff[2], vd, vel[2], self.int_d, g.z_vel_p, g.z_vel_i, g.z_vel_d,
+                                   acc_meas[2], lim, dt, saturated)
+        return [an, ae, ad]
 
 
 class HoverThrustEstimator:

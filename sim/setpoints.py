@@ -18,6 +18,7 @@ ATT_IGNORE_PITCH_RATE = 2
 ATT_IGNORE_YAW_RATE = 4
 ATT_IGNORE_THRUST = 64
 ATT_IGNORE_ATTITUDE = 128
+_ATT_IGNORE_RATES = ATT_IGNORE_ROLL_RATE | ATT_IGNORE_PITCH_RATE | ATT_IGNORE_YAW_RATE
 
 # SET_POSITION_TARGET_LOCAL_NED type_mask bits.
 POS_IGNORE = (1, 2, 4)
@@ -59,24 +60,32 @@ class LocalSetpoint:
     yaw_rate: float  # rad/s, NaN = none
 
 
+_NUMBER = (float, int)
+
+
 def _finite(x: float) -> bool:
-    return isinstance(x, float | int) and math.isfinite(x)
+    return isinstance(x, _NUMBER) and math.isfinite(x)
 
 
 def parse_attitude_target(type_mask: int, q, body_rates, thrust) -> AttitudeSetpoint:
+    # Runs for every setpoint (100 Hz): the checks are written out rather than generator expressions,
+    # in the same order, so the same message is refused with the same reason.
     out_q = None
     if not type_mask & ATT_IGNORE_ATTITUDE:
-        if len(q) != 4 or not all(_finite(x) for x in q):
+        if len(q) != 4:
             raise SetpointRejected("q: not finite")
-        n = math.sqrt(sum(x * x for x in q))
+        q0, q1, q2, q3 = q
+        if not (_finite(q0) and _finite(q1) and _finite(q2) and _finite(q3)):
+            raise SetpointRejected("q: not finite")
+        n = math.sqrt(sum((q0 * q0, q1 * q1, q2 * q2, q3 * q3)))
         if abs(n - 1.0) > Q_NORM_TOLERANCE:
             raise SetpointRejected(f"q: norm {n:.3f} is not 1")
-        out_q = tuple(float(x) / n for x in q)
+        out_q = (float(q0) / n, float(q1) / n, float(q2) / n, float(q3) / n)
     rates = None
-    rate_bits = (ATT_IGNORE_ROLL_RATE, ATT_IGNORE_PITCH_RATE, ATT_IGNORE_YAW_RATE)
-    if out_q is None or not all(type_mask & b for b in rate_bits):
+    if out_q is None or type_mask & _ATT_IGNORE_RATES != _ATT_IGNORE_RATES:
+        r0, r1, r2 = body_rates
         vals = []
-        for bit, r in zip(rate_bits, body_rates, strict=True):
+        for bit, r in ((ATT_IGNORE_ROLL_RATE, r0), (ATT_IGNORE_PITCH_RATE, r1), (ATT_IGNORE_YAW_RATE, r2)):
             if type_mask & bit:
                 vals.append(0.0)
                 continue

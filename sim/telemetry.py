@@ -10,7 +10,9 @@ import math
 
 from pymavlink.dialects.v20 import common as mavlink
 
+from sim import kernel as K
 from sim.commander import HOLD, LAND, OFFBOARD, RTL, TAKEOFF, custom_mode
+from sim.link import payload_packer
 
 EARTH_RADIUS_M = 6_378_137.0
 # SYS_STATUS sensor bits PX4 reports on a healthy multicopter with GPS.
@@ -32,6 +34,11 @@ _CAPABILITIES = (
 PX4_VERSION = (1 << 24) | (15 << 16) | (0 << 8) | 255  # v1.15.0, FIRMWARE_VERSION_TYPE_OFFICIAL
 _LPN = mavlink.MAVLink_local_position_ned_message
 _AQ = mavlink.MAVLink_attitude_quaternion_message
+_LPN_ID, _LPN_PACK = _LPN.id, _LPN.unpacker.pack
+_AQ_ID, _AQ_PACK = _AQ.id, _AQ.unpacker.pack
+_MAVLINK_VERSION = 3  # HEARTBEAT.mavlink_version, pymavlink's default
+_NO_OFFSET_Q = (0.0, 0.0, 0.0, 0.0)  # ATTITUDE_QUATERNION.repr_offset_q: none
+_SYS_STATUS = (_SENSORS, _SENSORS, _SENSORS, 200, 16200, 500, 100, 0, 0, 0, 0, 0, 0, 0, 0, 0)
 _AUTO_FLAGS = (mavlink.MAV_MODE_FLAG_AUTO_ENABLED | mavlink.MAV_MODE_FLAG_GUIDED_ENABLED
                | mavlink.MAV_MODE_FLAG_STABILIZE_ENABLED)
 
@@ -39,37 +46,61 @@ _AUTO_FLAGS = (mavlink.MAV_MODE_FLAG_AUTO_ENABLED | mavlink.MAV_MODE_FLAG_GUIDED
 class Telemetry:
     def __init__(self, ap):
         self.ap = ap
-        self.builders = {
-            mavlink.MAVLINK_MSG_ID_HEARTBEAT: self.heartbeat,
-            mavlink.MAVLINK_MSG_ID_LOCAL_POSITION_NED: self.local_position_ned,
-            mavlink.MAVLINK_MSG_ID_ATTITUDE_QUATERNION: self.attitude_quaternion,
-            mavlink.MAVLINK_MSG_ID_ATTITUDE: self.attitude,
-            mavlink.MAVLINK_MSG_ID_GLOBAL_POSITION_INT: self.global_position_int,
-            mavlink.MAVLINK_MSG_ID_EXTENDED_SYS_STATE: self.extended_sys_state,
-            mavlink.MAVLINK_MSG_ID_SYS_STATUS: self.sys_status,
-            mavlink.MAVLINK_MSG_ID_HOME_POSITION: self.home_position,
-            mavlink.MAVLINK_MSG_ID_AUTOPILOT_VERSION: self.autopilot_version,
+        # Every stream as (message class, field values in the class's field order): one source of the values
+        # for both ways of sending. `builders` make pymavlink message objects (one-shot replies, a link that
+        # signs); `tick` packs the same values straight into payloads (Link.send_payload, the same bytes).
+        self.streams = {
+            mavlink.MAVLINK_MSG_ID_HEARTBEAT: (mavlink.MAVLink_heartbeat_message, self.heartbeat_fields),
+            _LPN.id: (_LPN, self.local_position_ned_fields),
+            _AQ.id: (_AQ, self.attitude_quaternion_fields),
+            mavlink.MAVLINK_MSG_ID_ATTITUDE: (mavlink.MAVLink_attitude_message, self.attitude_fields),
+            mavlink.MAVLINK_MSG_ID_GLOBAL_POSITION_INT: (mavlink.MAVLink_global_position_int_message,
+                                                         self.global_position_int_fields),
+            mavlink.MAVLINK_MSG_ID_EXTENDED_SYS_STATE: (mavlink.MAVLink_extended_sys_state_message,
+                                                        self.extended_sys_state_fields),
+            mavlink.MAVLINK_MSG_ID_SYS_STATUS: (mavlink.MAVLink_sys_status_message, self.sys_status_fields),
+            mavlink.MAVLINK_MSG_ID_HOME_POSITION: (mavlink.MAVLink_home_position_message, self.home_position_fields),
         }
-        # Hot streams framed without pymavlink message objects (Link.send_payload), same bytes.
-        self.payloads = {
-            mavlink.MAVLINK_MSG_ID_LOCAL_POSITION_NED: self.local_position_ned_payload,
-            mavlink.MAVLINK_MSG_ID_ATTITUDE_QUATERNION: self.attitude_quaternion_payload,
-        }
+        self.builders = {mid: _builder(cls, fields) for mid, (cls, fields) in self.streams.items()}
+        self.builders[mavlink.MAVLINK_MSG_ID_AUTOPILOT_VERSION] = self.autopilot_version
+        # Per stream: id, crc_extra, and the payload packer of its field values.
+        self._packers = {mid: (mid, cls.crc_extra, payload_packer(cls), fields)
+                         for mid, (cls, fields) in self.streams.items()}
         from sim.handlers import Handlers
         self.handlers = Handlers(ap, self)
+        self.handle = self.handlers.handle
 
-    def handle(self, link, msg) -> None:
-        self.handlers.handle(link, msg)
-
-    def tick(self, t_s: float) -> None:
-        payloads = self.payloads
+    def tick(self, t_s: float, s=None) -> None:
+        """Send the streams due at physics time t_s; `s`: the plant's state snapshot of this instant (taken
+        if not given). LOCAL_POSITION_NED and ATTITUDE_QUATERNION, the control-rate streams, are packed from
+        the snapshot directly; the others from their field values."""
+        boot_ms = None
         for link in self.ap.links:
-            fast = link.fast
-            for mid in link.due(t_s):
-                if fast and mid in payloads:
-                    link.send_payload(mid, *payloads[mid]())
-                else:
+            due = link.due(t_s)
+            if not due:
+                continue
+            if not link.fast:
+                for mid in due:
                     link.send(self.builders[mid](link.mav))
+                continue
+            for mid in due:
+                if mid == _LPN_ID or mid == _AQ_ID:
+                    if boot_ms is None:
+                        if s is None:
+                            s = self.ap.plant.snapshot()
+                        boot_ms = self.boot_ms()
+                    if mid == _LPN_ID:
+                        o = self.ap.origin_ned
+                        payload = _LPN_PACK(boot_ms, s[K.PN] - o[0], s[K.PE] - o[1], s[K.PD] - o[2], s[K.VN],
+                                            s[K.VE], s[K.VD])
+                        link.send_payload(_LPN_ID, _LPN.crc_extra, payload)
+                    else:
+                        payload = _AQ_PACK(boot_ms, s[K.QW], s[K.QX], s[K.QY], s[K.QZ], s[K.WX], s[K.WY], s[K.WZ],
+                                           0.0, 0.0, 0.0, 0.0)
+                        link.send_payload(_AQ_ID, _AQ.crc_extra, payload)
+                else:
+                    msg_id, crc_extra, pack, fields = self._packers[mid]
+                    link.send_payload(msg_id, crc_extra, pack(fields()))
 
     def flush_statustext(self) -> None:
         msgs = self.ap.commander.messages
@@ -80,11 +111,11 @@ class Telemetry:
                 link.send(link.mav.statustext_encode(severity, text.encode()[:50]))
         msgs.clear()
 
-    # ------------------------------------------------------------------------------ builders
+    # ------------------------------------------------------------------------------ stream contents
     def boot_ms(self) -> int:
         return int((self.ap.t_s - self.ap.t0_s) * 1000.0) & 0xFFFFFFFF
 
-    def heartbeat(self, mav):
+    def heartbeat_fields(self):
         com = self.ap.commander
         base = mavlink.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED
         if com.armed:
@@ -97,32 +128,22 @@ class Telemetry:
             status = mavlink.MAV_STATE_CRITICAL
         else:
             status = mavlink.MAV_STATE_ACTIVE if com.armed else mavlink.MAV_STATE_STANDBY
-        return mav.heartbeat_encode(mavlink.MAV_TYPE_QUADROTOR, mavlink.MAV_AUTOPILOT_PX4, base,
-                                    custom_mode(com.mode), status)
+        return (mavlink.MAV_TYPE_QUADROTOR, mavlink.MAV_AUTOPILOT_PX4, base, custom_mode(com.mode), status,
+                _MAVLINK_VERSION)
 
-    def local_position_ned(self, mav):
+    def local_position_ned_fields(self):
         x, y, z = self.ap.local_position()
         p = self.ap.plant
-        return mav.local_position_ned_encode(self.boot_ms(), x, y, z, p.vn, p.ve, p.vd)
+        return (self.boot_ms(), x, y, z, p.vn, p.ve, p.vd)
 
-    def local_position_ned_payload(self):
-        x, y, z = self.ap.local_position()
+    def attitude_quaternion_fields(self):
         p = self.ap.plant
-        return _LPN.crc_extra, _LPN.unpacker.pack(self.boot_ms(), x, y, z, p.vn, p.ve, p.vd)
+        return (self.boot_ms(), p.qw, p.qx, p.qy, p.qz, p.wx, p.wy, p.wz, _NO_OFFSET_Q)
 
-    def attitude_quaternion_payload(self):
-        p = self.ap.plant
-        return _AQ.crc_extra, _AQ.unpacker.pack(self.boot_ms(), p.qw, p.qx, p.qy, p.qz, p.wx, p.wy, p.wz,
-                                                0.0, 0.0, 0.0, 0.0)
-
-    def attitude_quaternion(self, mav):
-        p = self.ap.plant
-        return mav.attitude_quaternion_encode(self.boot_ms(), p.qw, p.qx, p.qy, p.qz, p.wx, p.wy, p.wz)
-
-    def attitude(self, mav):
+    def attitude_fields(self):
         p = self.ap.plant
         roll, pitch, yaw = self.ap.euler()
-        return mav.attitude_encode(self.boot_ms(), roll, pitch, yaw, p.wx, p.wy, p.wz)
+        return (self.boot_ms(), roll, pitch, yaw, p.wx, p.wy, p.wz)
 
     def geodetic(self, north_m: float, east_m: float, down_m: float):
         """World NED -> (lat_deg, lon_deg, alt_m AMSL); flat earth about the world origin."""
@@ -131,16 +152,15 @@ class Telemetry:
         lon = lon0 + math.degrees(east_m / (EARTH_RADIUS_M * math.cos(math.radians(lat0))))
         return lat, lon, alt0 - down_m
 
-    def global_position_int(self, mav):
+    def global_position_int_fields(self):
         p = self.ap.plant
         lat, lon, alt = self.geodetic(p.pn, p.pe, p.pd)
         home_down = self.ap.commander.home[2] + self.ap.origin_ned[2]
         hdg = int(round(math.degrees(self.ap.yaw()) * 100.0)) % 36000
-        return mav.global_position_int_encode(
-            self.boot_ms(), int(round(lat * 1e7)), int(round(lon * 1e7)), int(round(alt * 1000.0)),
-            int(round((home_down - p.pd) * 1000.0)), _cm(p.vn), _cm(p.ve), _cm(p.vd), hdg)
+        return (self.boot_ms(), int(round(lat * 1e7)), int(round(lon * 1e7)), int(round(alt * 1000.0)),
+                int(round((home_down - p.pd) * 1000.0)), _cm(p.vn), _cm(p.ve), _cm(p.vd), hdg)
 
-    def extended_sys_state(self, mav):
+    def extended_sys_state_fields(self):
         com = self.ap.commander
         if com.landed:
             state = mavlink.MAV_LANDED_STATE_ON_GROUND
@@ -150,23 +170,31 @@ class Telemetry:
             state = mavlink.MAV_LANDED_STATE_LANDING
         else:
             state = mavlink.MAV_LANDED_STATE_IN_AIR
-        return mav.extended_sys_state_encode(mavlink.MAV_VTOL_STATE_UNDEFINED, state)
+        return (mavlink.MAV_VTOL_STATE_UNDEFINED, state)
 
-    def sys_status(self, mav):
-        return mav.sys_status_encode(_SENSORS, _SENSORS, _SENSORS, 200, 16200, 500, 100, 0, 0, 0, 0, 0, 0)
+    def sys_status_fields(self):
+        return _SYS_STATUS
 
-    def home_position(self, mav):
+    def home_position_fields(self):
         hx, hy, hz = self.ap.commander.home
         o = self.ap.origin_ned
         lat, lon, alt = self.geodetic(hx + o[0], hy + o[1], hz + o[2])
-        return mav.home_position_encode(int(round(lat * 1e7)), int(round(lon * 1e7)), int(round(alt * 1000.0)),
-                                        hx, hy, hz, (1.0, 0.0, 0.0, 0.0), 0.0, 0.0, 0.0,
-                                        int((self.ap.t_s - self.ap.t0_s) * 1e6))
+        return (int(round(lat * 1e7)), int(round(lon * 1e7)), int(round(alt * 1000.0)), hx, hy, hz,
+                (1.0, 0.0, 0.0, 0.0), 0.0, 0.0, 0.0, int((self.ap.t_s - self.ap.t0_s) * 1e6))
+
+    # ------------------------------------------------------------------------------ message objects
+    def home_position(self, mav):
+        return self.builders[mavlink.MAVLINK_MSG_ID_HOME_POSITION](mav)
 
     def autopilot_version(self, mav):
         vid = self.ap.cfg.vehicle_id
         return mav.autopilot_version_encode(_CAPABILITIES, PX4_VERSION, 0, 0, 0, [0] * 8, [0] * 8, [0] * 8,
                                             0, 0, vid)
+
+
+def _builder(cls, fields):
+    """mav -> the stream's pymavlink message (what mav.<name>_encode(*fields) returns)."""
+    return lambda mav: cls(*fields())
 
 
 def _cm(v_m_s: float) -> int:

@@ -59,8 +59,10 @@ SPIN_S = float(os.environ.get("FORMATION_INPROC_SPIN_S", "0.003"))
 def _recv(conn, spin_s: float = SPIN_S):
     if spin_s > 0.0 and not conn.poll(0):
         end = time.perf_counter() + spin_s
+        # Yield while polling: on a busy machine (another process on a core) the one we wait for may be queued
+        # on this very core, and a plain spin would hold it off for the whole spin.
         while not conn.poll(0) and time.perf_counter() < end:
-            pass
+            os.sched_yield()
     return conn.recv()
 
 

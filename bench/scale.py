@@ -35,7 +35,7 @@ from pathlib import Path
 
 from agent.formation import FormationPlan
 from bench.scenario_gen import write
-from launcher.launch import AGENT_PORT_BASE, LaunchOptions, MultiProcessFleet, prepare
+from launcher.launch import AGENT_PORT_BASE, LaunchOptions, MultiProcessFleet, prepare, router_endpoint
 from launcher.metrics import edge_errors_now
 from launcher.sequence import RunAborted, Sequencer
 from launcher.supervise import Supervisor
@@ -45,8 +45,7 @@ WINDOW_LEAD_S = 0.5
 # bind 1000 above the agents instead.
 SIM_PORT_SHIFT = 1000
 ROUTER_ABOVE = 16  # --topology auto: a peer mesh up to this many vehicles, one router beyond
-ROUTER_NICE = -10  # a root benchmark raises the router's priority (below, why)
-ROUTER_PORT_BASE = 17000  # + port offset mod 1000: below the ephemeral range, away from the MAVLink ports
+ROUTER_NICE = -10  # a root benchmark raises the router's priority (BenchFleet, why)
 ERROR_S = 2.0
 CLK_TCK = os.sysconf("SC_CLK_TCK")
 
@@ -75,6 +74,12 @@ class BenchFleet(MultiProcessFleet):
         env = {"FORMATION_EPOCH": repr(self.epoch), "FORMATION_SPEED": repr(self.opts.speed),
                "PYTHONUNBUFFERED": "1", "FORMATION_PROBE": "1"}
         clock_args = ["--epoch", repr(self.epoch), "--speed", repr(self.opts.speed)]
+        if self.opts.router:
+            self._start_router(py, env)
+            try:  # every sample of the fleet passes through it: it must not wait behind 2N vehicle processes
+                os.setpriority(os.PRIO_PROCESS, self.children_by_role["router"][0].pid, ROUTER_NICE)
+            except OSError:  # not root: it runs at the default priority
+                pass
         self.operator = Operator(self.sc.fleet, self.clock, self.sc.network, watch_states=False)
         off = self.opts.port_offset
         for v in self.sc.vehicles:
@@ -130,27 +135,10 @@ def topology_for(n: int, topology: str = "auto") -> str:
     return topology
 
 
-def _start_router(sup: Supervisor, endpoint: str):
-    child = sup.spawn("router", [sys.executable, "-m", "launcher.cli", "router", "--listen", endpoint])
-    deadline = time.monotonic() + 15.0
-    while time.monotonic() < deadline:
-        if "router ready" in child.log_path.read_text(errors="replace"):
-            try:  # every sample of the fleet passes through it: it must not wait behind 2N vehicle processes
-                os.setpriority(os.PRIO_PROCESS, child.pid, ROUTER_NICE)
-            except (PermissionError, OSError):  # not root: it runs at the default priority
-                pass
-            return child
-        if not child.alive():
-            break
-        time.sleep(0.05)
-    raise RuntimeError(f"the router did not come up (log: {child.log_path})")
-
-
 def run(n: int, rate_hz: float, duration_s: float, port_offset: int = 5000, log=None,
         error_s: float = ERROR_S, topology: str = "auto", keep_logs: str | None = None) -> dict:
     log = log or (lambda msg: None)
     topology = topology_for(n, topology)
-    router_ep = f"tcp/127.0.0.1:{ROUTER_PORT_BASE + port_offset % 1000}"
     with tempfile.TemporaryDirectory(prefix="bench-scale-") as d:
         d = Path(d)
         src = d / "gen.toml"
@@ -161,23 +149,19 @@ def run(n: int, rate_hz: float, duration_s: float, port_offset: int = 5000, log=
         # refuse the start.
         with open(src, "a") as f:
             f.write("\n[comms]\nmax_clock_offset_ms = 1000.0\n")
-            if topology == "router":
-                f.write(f'\n[network]\nmode = "client"\nlisten = []\nconnect = ["{router_ep}"]\nmulticast = false\n')
-        opts = LaunchOptions(scenario=str(src), out=str(d / "run"), port_offset=port_offset, quiet=True)
+        # The launcher's --router: the run's scenario then makes every session a client of that router.
+        opts = LaunchOptions(scenario=str(src), out=str(d / "run"), port_offset=port_offset, quiet=True,
+                             router=topology == "router")
         sc, out = prepare(opts)
         plan = FormationPlan(sc)
         sup = Supervisor(out / "logs")
         fleet = BenchFleet(sc, out, opts, sup)
         zkey = f"bench/{fleet_name}/zenoh_pair"
         zfile = d / "zenoh_pair.json"
-        router = None
         try:
             t_launch = time.monotonic()
-            zargs = []
-            if topology == "router":
-                router = _start_router(sup, router_ep)
-                zargs = ["--connect", router_ep]
             fleet.start_processes()
+            zargs = ["--connect", router_endpoint(opts)] if opts.router else []
             py = sys.executable
             zsub = sup.spawn("zenoh-sub", [py, "-m", "bench.zenoh_pair", "sub", "--key", zkey, "--out", str(zfile)]
                              + zargs)
@@ -195,7 +179,7 @@ def run(n: int, rate_hz: float, duration_s: float, port_offset: int = 5000, log=
             _sleep_until(fleet, start_t + WINDOW_LEAD_S)
             agents = {c.name: c.pid for c in fleet.children_by_role["agent"]}
             sims = {c.name: c.pid for c in fleet.children_by_role["sim"]}
-            others = [router.pid] if router is not None else []  # the router's routing is the fleet's cost too
+            others = [c.pid for c in fleet.children_by_role["router"]]  # its routing is the fleet's cost too
             st0, _ = fleet.snapshot()
             c0 = {pid: cpu_s(pid) for pid in [*agents.values(), *sims.values(), *others]}
             w0 = time.monotonic()
@@ -221,8 +205,6 @@ def run(n: int, rate_hz: float, duration_s: float, port_offset: int = 5000, log=
                 if z in locals():
                     sup.stop([locals()[z]])
             fleet.stop()
-            if router is not None:
-                sup.stop([router])
             sup.stop()
         span = w1 - w0
         cpu = {pid: 100.0 * (c1[pid] - c0[pid]) / span for pid in c0}

@@ -1,7 +1,8 @@
 """Wire format v1 (DESIGN.md "Wire format"): msgpack maps, one message per Zenoh sample.
 
 State, key `formation/<fleet>/vehicle/<id>/state`, at the control rate:
-    {"ver": 1, "id": int, "seq": int >= 0, "t": float (run clock, s),
+    {"ver": 1, "id": int, "seq": int >= 0, "t": float (run clock, s: when the sample was published; p and vel
+     are the newest telemetry, read at the start of that control tick),
      "p": [x, y, z] (world ENU, m), "vel": [vx, vy, vz] (m/s), "acc": [ax, ay, az] (m/s^2, optional),
      "phase": str, "run": int (optional)}
   `run` is a random 31-bit number drawn once per sender process: it tells a restarted sender (new run,

@@ -181,9 +181,13 @@ def _worker_main(conn, others, sc, scenario_file, vids, t0, compiled, ppid) -> N
         try:
             reply = shard.round(*msg)
         except Exception as exc:
-            conn.send(("error", f"{type(exc).__name__}: {exc}", traceback.format_exc()))
+            reply = ("error", f"{type(exc).__name__}: {exc}", traceback.format_exc())
+        try:
+            conn.send(reply)
+        except OSError:  # the coordinator is gone: so are we, quietly
             return
-        conn.send(reply)
+        if reply[0] == "error":
+            return
 
 
 class WorkerFleet(LockstepIO):

@@ -8,9 +8,9 @@ trip per tick); workers 1..K-1 are child processes. Per control tick there is on
 coordinator sends "advance to t" with the states that other workers' vehicles published in the previous round
 (only those a local vehicle subscribes to) and any operator commands; the worker does exactly what
 `InProcFleet.advance` does for its vehicles (sims to t, then agents tick at t) and returns what its vehicles
-published, as a small list of (key, bytes). Each side polls its pipe for a few ms before blocking on it
-(FORMATION_INPROC_SPIN_S, default 0.003; 0 = block at once): waking a blocked process on an idle virtual CPU
-costs more than a round of 16 vehicles' work.
+published, as a small list of (key, bytes). Each side polls its pipe for a few ms (SPIN_S, yielding the CPU
+between polls) before blocking on it: waking a blocked process on an idle virtual CPU can cost more than a
+round of 16 vehicles' work.
 
 The one difference from one process: a state crosses workers one round late. Inside a worker (and with
 K = 1) a state is in its children's inboxes as soon as it is published, so a child that ticks after its
@@ -53,7 +53,7 @@ VIRTUAL_COST = 0.2  # a virtual leader's tick against a simulated vehicle's (sim
 CLOSE_TIMEOUT_S = 2.0
 # Before blocking on its pipe, a side polls it this long: the other side answers within a round (~1-5 ms) and a
 # blocked process on an idle (virtual) CPU takes far longer than a poll to be woken up again.
-SPIN_S = float(os.environ.get("FORMATION_INPROC_SPIN_S", "0.003"))
+SPIN_S = 0.003
 
 
 def _recv(conn, spin_s: float = SPIN_S):

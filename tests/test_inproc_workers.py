@@ -182,6 +182,15 @@ def test_launch_with_two_workers_flies_and_reports(tmp_path):
     assert r.returncode == 0, r.stderr
     rep = json.loads((out / "report.json").read_text())
     assert rep["formation_error_m"]["final"] < 0.10
+    assert [p for p in Path("/proc").iterdir() if p.name.isdigit() and alive(int(p.name))
+            and str(out).encode() in _cmdline(p)] == []  # forked workers carry the launcher's command line
+
+
+def _cmdline(p: Path) -> bytes:
+    try:
+        return (p / "cmdline").read_bytes()
+    except OSError:
+        return b""
 
 
 @pytest.mark.parametrize("argv,msg", [

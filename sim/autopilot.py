@@ -38,9 +38,10 @@ from sim.telemetry import Telemetry
 _PN, _PE, _PD, _VN, _VE, _VD = kernel.PN, kernel.PE, kernel.PD, kernel.VN, kernel.VE, kernel.VD
 _QW, _QX, _QY, _QZ, _ON_GROUND = kernel.QW, kernel.QX, kernel.QY, kernel.QZ, kernel.ON_GROUND
 _ACC_N, _ACC_E, _ACC_D = kernel.ACC_N, kernel.ACC_E, kernel.ACC_D
-_U_QW, _U_QX, _U_QY, _U_QZ, _U_THRUST = kernel.U_QW, kernel.U_QX, kernel.U_QY, kernel.U_QZ, kernel.U_THRUST
-_U_YAWFF, _U_DIRECT, _U_LANDED = kernel.U_YAWFF, kernel.U_DIRECT, kernel.U_LANDED
 _U_RSPX, _U_RSPY, _U_RSPZ = kernel.U_RSPX, kernel.U_RSPY, kernel.U_RSPZ
+# `advance` fills the kernel inputs u with one slice assignment in this order.
+assert (kernel.U_QW, kernel.U_QX, kernel.U_QY, kernel.U_QZ, kernel.U_THRUST, kernel.U_YAWFF, kernel.U_DIRECT,
+        kernel.U_LANDED, kernel.U_RSPX, kernel.U_RSPY, kernel.U_RSPZ) == tuple(range(kernel.NU))
 
 
 @dataclass(frozen=True)
@@ -140,13 +141,11 @@ class SimAutopilot:
             # Motors on: every step up to the next outer tick in one kernel call (attitude loop every n_att
             # steps, rate loop and physics every step); the outer loop's targets are constant meanwhile.
             q = self.q_sp
-            u[_U_QW], u[_U_QX], u[_U_QY], u[_U_QZ] = q[0], q[1], q[2], q[3]
-            u[_U_THRUST] = self.thrust_sp
-            u[_U_YAWFF] = self.yaw_rate_ff
-            u[_U_DIRECT] = 0.0 if self.rates_direct is None else 1.0
-            u[_U_LANDED] = 1.0 if self.commander.landed else 0.0
             rsp = self.rsp
-            u[_U_RSPX], u[_U_RSPY], u[_U_RSPZ] = rsp[0], rsp[1], rsp[2]
+            # All inputs in one slice assignment (a float64 array takes eleven item stores at ~0.1 us each).
+            u[:] = (q[0], q[1], q[2], q[3], self.thrust_sp, self.yaw_rate_ff,
+                    0.0 if self.rates_direct is None else 1.0, 1.0 if self.commander.landed else 0.0,
+                    rsp[0], rsp[1], rsp[2])
             k = inner(plant.x, plant.params, self.rate.x, self.rate.params, self.att.params, u, k,
                       min(last, (k // n_pos + 1) * n_pos), n_att, dt)
             self.rsp = (float(u[_U_RSPX]), float(u[_U_RSPY]), float(u[_U_RSPZ]))

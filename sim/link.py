@@ -139,11 +139,13 @@ class Link:
         object: the telemetry hot path (LOCAL_POSITION_NED, ATTITUDE_QUATERNION at the control rate)."""
         mav = self.mav
         payload = payload.rstrip(b"\0") or payload[:1]
-        body = _HEADER.pack(253, len(payload), 0, 0, mav.seq, mav.srcSystem, mav.srcComponent, msg_id & 0xFFFF,
-                            msg_id >> 16) + payload
-        crc = _MCRF4XX(_BYTE[crc_extra], _MCRF4XX(body[1:], 0xFFFF))
-        mav.seq = (mav.seq + 1) & 0xFF
-        self.transport.send(body + _CRC.pack(crc))
+        seq = mav.seq
+        header = _HEADER.pack(253, len(payload), 0, 0, seq, mav.srcSystem, mav.srcComponent, msg_id & 0xFFFF,
+                              msg_id >> 16)
+        # The CRC runs over the header after the magic byte, the payload, then crc_extra: in three pieces.
+        crc = _MCRF4XX(_BYTE[crc_extra], _MCRF4XX(payload, _MCRF4XX(header[1:], 0xFFFF)))
+        mav.seq = (seq + 1) & 0xFF
+        self.transport.send(b"".join((header, payload, _CRC.pack(crc))))
         self.sent += 1
 
     def receive(self) -> list:

@@ -46,6 +46,8 @@ _AUTO_FLAGS = (mavlink.MAV_MODE_FLAG_AUTO_ENABLED | mavlink.MAV_MODE_FLAG_GUIDED
 class Telemetry:
     def __init__(self, ap):
         self.ap = ap
+        # Radius of the parallel through the home latitude (geodetic's east scale; a constant of the run).
+        self._east_radius_m = EARTH_RADIUS_M * math.cos(math.radians(ap.cfg.settings.home_lat_lon_alt[0]))
         # Every stream as (message class, field values in the class's field order): one source of the values
         # for both ways of sending. `builders` make pymavlink message objects (one-shot replies, a link that
         # signs); `tick` packs the same values straight into payloads (Link.send_payload, the same bytes).
@@ -149,7 +151,7 @@ class Telemetry:
         """World NED -> (lat_deg, lon_deg, alt_m AMSL); flat earth about the world origin."""
         lat0, lon0, alt0 = self.ap.cfg.settings.home_lat_lon_alt
         lat = lat0 + math.degrees(north_m / EARTH_RADIUS_M)
-        lon = lon0 + math.degrees(east_m / (EARTH_RADIUS_M * math.cos(math.radians(lat0))))
+        lon = lon0 + math.degrees(east_m / self._east_radius_m)
         return lat, lon, alt0 - down_m
 
     def global_position_int_fields(self):

@@ -97,9 +97,11 @@ def run(ap: SimAutopilot, clock, sockets, until_s: float | None = None) -> None:
     """Real-time loop: wake at each outer-loop tick of the run clock, or when input arrives.
 
     The deadline is one outer period after the physics time just reached. After a datagram woke the loop
-    between two ticks that lies past the next tick, so under a steady setpoint stream the ticks run when the
-    setpoints arrive: one wake-up per tick instead of two (measured: 0.5 points of a core less at 100 Hz
-    than waking for each tick as well; a wake-up costs tens of us of CPU on this VM)."""
+    between two ticks that lies past the next tick, so a tick can run up to one period late, when the next
+    setpoint arrives, and then takes one wake-up instead of two. Kept as it was: a deadline at the next
+    tick boundary (punctual ticks, always two wake-ups per period at a 100 Hz stream) cost 0.3-0.8 points of
+    a core more in one side-by-side run of 3 rounds; a wake-up costs 40-55 us of CPU on this VM. With the
+    bench's 100 Hz stream either loop woke 155-200 times/s."""
     period_s = ap.dt_pos
     ready = True
     while until_s is None or ap.t_s < until_s:

@@ -87,6 +87,8 @@ class SimAutopilot:
         self.links = [Link(transport, config.vehicle_id, 1, s.telemetry_rate_hz)]
         if gcs_transport is not None:
             self.links.append(Link(gcs_transport, config.vehicle_id, 1, s.telemetry_rate_hz))
+        for link in self.links:
+            link.batch = True  # one datagram per advance() and link (flushed there)
         self.telemetry = Telemetry(self)
         # Inner-loop targets (NED / FRD), written by the outer loop, read every step.
         self.q_sp = (self.plant.qw, self.plant.qx, self.plant.qy, self.plant.qz)
@@ -108,10 +110,18 @@ class SimAutopilot:
         return self.t0_s + self.step_index * self.dt
 
     def advance(self, t_s: float, receive: bool = True) -> None:
-        """Handle pending MAVLink input, then simulate up to run time t_s.
+        """Handle pending MAVLink input, then simulate up to run time t_s; what that sent leaves as one datagram
+        per link (as PX4 sends one loop iteration's messages on a network link).
 
         receive=False skips reading the transports: for a caller that knows nothing is pending (the
         real-time loop after select() timed out; what arrives meanwhile wakes the next select at once)."""
+        try:
+            self._advance(t_s, receive)
+        finally:
+            for link in self.links:
+                link.flush()
+
+    def _advance(self, t_s: float, receive: bool) -> None:
         if receive:
             handle = self.telemetry.handle
             for link in self.links:

@@ -104,6 +104,9 @@ def payload_packer(cls):
     return pack_arrays
 
 
+BATCH_BYTES = 1400  # a batched datagram stays below a typical 1500-byte MTU (PX4's network buffer is as small)
+
+
 class Link:
     def __init__(self, transport, system_id: int, component_id: int = 1, telemetry_rate_hz: float = 50.0):
         self.transport = transport
@@ -120,12 +123,35 @@ class Link:
         self.received = 0
         self.bad = 0
         self.fast_receive = _MCRF4XX is not None  # False: every datagram through pymavlink's parser (tests)
+        # PX4 on a network link collects the messages of one loop iteration in one buffer and sends it as one
+        # datagram (Mavlink::send_bytes / send_finish); so does this link when `batch` is on: frames queue
+        # until `flush()` (SimAutopilot.advance calls it at its end) or until the next would pass BATCH_BYTES.
+        self.batch = False
+        self._out: list[bytes] = []
+        self._out_len = 0
+
+    def _emit(self, frame: bytes) -> None:
+        if not self.batch:
+            self.transport.send(frame)
+            return
+        if self._out_len + len(frame) > BATCH_BYTES:
+            self.flush()
+        self._out.append(frame)
+        self._out_len += len(frame)
+
+    def flush(self) -> None:
+        """Send the queued frames as one datagram (nothing when the queue is empty)."""
+        if self._out:
+            data = self._out[0] if len(self._out) == 1 else b"".join(self._out)
+            self._out.clear()
+            self._out_len = 0
+            self.transport.send(data)
 
     def send(self, msg) -> None:
         mav = self.mav
         buf = msg.pack(mav)
         mav.seq = (mav.seq + 1) & 0xFF
-        self.transport.send(buf)
+        self._emit(buf)
         self.sent += 1
 
     @property
@@ -145,7 +171,7 @@ class Link:
         # The CRC runs over the header after the magic byte, the payload, then crc_extra: in three pieces.
         crc = _MCRF4XX(_BYTE[crc_extra], _MCRF4XX(payload, _MCRF4XX(header[1:], 0xFFFF)))
         mav.seq = (seq + 1) & 0xFF
-        self.transport.send(b"".join((header, payload, _CRC.pack(crc))))
+        self._emit(b"".join((header, payload, _CRC.pack(crc))))
         self.sent += 1
 
     def receive(self) -> list:

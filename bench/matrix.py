@@ -49,7 +49,7 @@ def _one(bench: str, args: list[str], timeout: float) -> dict:
     return row
 
 
-def run(out: Path, runs: int, only: set[str], max_n: int = 10**6) -> None:
+def run(out: Path, runs: int, only: set[str], max_n: int = 10**6, pause_s: float = 0.0) -> None:
     out.parent.mkdir(parents=True, exist_ok=True)
     for k in range(runs):
         jobs = []
@@ -62,6 +62,9 @@ def run(out: Path, runs: int, only: set[str], max_n: int = 10**6) -> None:
             jobs += [("scale", ["--vehicles", str(n), "--rate", str(hz), "--duration", str(SCALE_WINDOW_S),
                                 "--topology", topo], 400.0) for n, hz, topo in SCALE if n <= max_n]
         for bench, args, timeout in jobs:
+            # This VM's cores run slower under sustained load (bench.agent's control law: 11.9 us on an idle
+            # machine, 15.0 us inside a back-to-back matrix); a pause lets each run start from the same state.
+            time.sleep(pause_s)
             row = _one(bench, args, timeout)
             row["pass"] = k + 1
             with open(out, "a") as f:
@@ -206,12 +209,13 @@ def main(argv=None) -> int:
     r.add_argument("--runs", type=int, default=3)
     r.add_argument("--only", default="agent,inproc,scale")
     r.add_argument("--max-n", type=int, default=10**6, help="skip scale configurations above N vehicles")
+    r.add_argument("--pause", type=float, default=0.0, help="idle seconds before each run (cool-down)")
     p = sub.add_parser("report")
     p.add_argument("file", type=Path)
     p.add_argument("--figure", type=Path)
     a = ap.parse_args(argv)
     if a.cmd == "run":
-        run(a.out, a.runs, set(a.only.split(",")), a.max_n)
+        run(a.out, a.runs, set(a.only.split(",")), a.max_n, a.pause)
     else:
         print(report(a.file, a.figure))
     return 0

@@ -2,17 +2,17 @@
 
     formation-sim --scenario S --id I [--speed X] [--epoch E] [--bind H:P] [--remote H:P] [--gcs]
 
-SimAutopilot + UdpTransport + a loop on absolute deadlines of the run clock: it sleeps in select() until
-the next outer-loop tick or until a datagram arrives, then catches the physics up to the clock. Bad
+SimAutopilot + UdpTransport + a loop on absolute deadlines of the run clock: it sleeps until the next
+outer-loop tick, reads what arrived meanwhile and catches the physics up to the clock (`run`). Bad
 input: one line on stderr, exit 2. SIGINT / SIGTERM: exit 0 at once.
 """
 
 from __future__ import annotations
 
 import argparse
-import select
 import signal
 import sys
+import time
 
 from sim.autopilot import SimAutopilot
 from sim.clock import clock_from_env
@@ -94,25 +94,23 @@ def main(argv: list[str] | None = None) -> int:
 
 
 def run(ap: SimAutopilot, clock, sockets, until_s: float | None = None) -> None:
-    """Real-time loop: wake at each outer-loop tick of the run clock, or when input arrives.
+    """Real-time loop: wake at each outer-loop tick of the run clock, read what arrived since, catch physics up.
 
-    The deadline is one outer period after the physics time just reached. After a datagram woke the loop
-    between two ticks that lies past the next tick, so a tick can run up to one period late, when the next
-    setpoint arrives, and then takes one wake-up instead of two. Kept as it was: a deadline at the next
-    tick boundary (punctual ticks, always two wake-ups per period at a 100 Hz stream) cost 0.3-0.8 points of
-    a core more in one side-by-side run of 3 rounds; a wake-up costs 40-55 us of CPU on this VM. With the
-    bench's 100 Hz stream either loop woke 155-200 times/s."""
-    period_s = ap.dt_pos
-    ready = True
+    One wake-up per outer tick (100 per second at the default 100 Hz), whatever the input rate: a wake-up
+    costs 40-55 us of CPU on the development VM, and waking for every datagram as well doubled them under a
+    100 Hz setpoint stream. Nothing is lost by waiting: a setpoint is first used by the outer loop at its next
+    tick either way (PX4's controllers too run on their own schedule); what does move is a reply (COMMAND_ACK,
+    PARAM_VALUE, TIMESYNC), which leaves up to one outer period (10 ms) later than on arrival. `sockets` are
+    only closed by the caller."""
+    n_pos, dt, t0 = ap.n_pos, ap.dt, ap.t0_s
     while until_s is None or ap.t_s < until_s:
-        # After a wake-up by timeout no datagram was pending: skip the read (one arriving since makes the
-        # next select return at once).
-        ap.advance(clock.now(), receive=ready)
-        timeout = clock.wall_until(ap.t_s + period_s)
-        if timeout > 0:
-            ready = bool(select.select(sockets, [], [], timeout)[0])
-        else:
-            ready = True
+        ap.advance(clock.now())
+        # The outer tick at step k runs when physics steps out of k: a step index on a tick boundary is a tick
+        # still to run, so wake one physics step after the next boundary (not a period after it: late telemetry).
+        k = ap.step_index
+        wait = clock.wall_until(t0 + (-(-k // n_pos) * n_pos + 1) * dt)
+        if wait > 0:
+            time.sleep(wait)
 
 
 if __name__ == "__main__":

@@ -66,13 +66,16 @@ def rss_mb(pid: int) -> float:
 class BenchFleet(MultiProcessFleet):
     """The launcher's multi-process fleet without the recorder, agents with the latency probe on."""
 
+    sim_numba = False  # the sims' inner-loop kernel compiled (sim.kernel, FORMATION_SIM_NUMBA)
+
     def start_processes(self) -> None:
         from launcher.operator import Operator
 
         py = sys.executable
         scen = str(self.out / "scenario.toml")
         env = {"FORMATION_EPOCH": repr(self.epoch), "FORMATION_SPEED": repr(self.opts.speed),
-               "PYTHONUNBUFFERED": "1", "FORMATION_PROBE": "1"}
+               "PYTHONUNBUFFERED": "1", "FORMATION_PROBE": "1",
+               "FORMATION_SIM_NUMBA": "1" if self.sim_numba else "0"}
         clock_args = ["--epoch", repr(self.epoch), "--speed", repr(self.opts.speed)]
         if self.opts.router:
             self._start_router(py, env)
@@ -136,9 +139,16 @@ def topology_for(n: int, topology: str = "auto") -> str:
 
 
 def run(n: int, rate_hz: float, duration_s: float, port_offset: int = 5000, log=None,
-        error_s: float = ERROR_S, topology: str = "auto", keep_logs: str | None = None) -> dict:
+        error_s: float = ERROR_S, topology: str = "auto", keep_logs: str | None = None,
+        sim_numba: bool = False) -> dict:
     log = log or (lambda msg: None)
     topology = topology_for(n, topology)
+    if sim_numba:
+        from sim import kernel
+
+        if not kernel.enable_numba():
+            raise RuntimeError("--sim-numba needs numba (pip install -e '.[fast]')")
+        kernel.warm_up()  # compiles into numba's on-disk cache once, so N sims only load it
     with tempfile.TemporaryDirectory(prefix="bench-scale-") as d:
         d = Path(d)
         src = d / "gen.toml"
@@ -156,6 +166,7 @@ def run(n: int, rate_hz: float, duration_s: float, port_offset: int = 5000, log=
         plan = FormationPlan(sc)
         sup = Supervisor(out / "logs")
         fleet = BenchFleet(sc, out, opts, sup)
+        fleet.sim_numba = sim_numba
         zkey = f"bench/{fleet_name}/zenoh_pair"
         zfile = d / "zenoh_pair.json"
         try:
@@ -240,6 +251,7 @@ def run(n: int, rate_hz: float, duration_s: float, port_offset: int = 5000, log=
                                   "one_way_p99": round(_pct(zlat, 0.99), 1) if zlat else None},
             "formation_error_final_m": None if err is None else round(err, 4),
             "topology": topology,
+            "sim_kernel": "numba" if sim_numba else "python",
             "router_cpu_percent": round(sum(cpu[p] for p in others), 2) if others else None,  # in the total
         }
         log("cpu % per agent: " + ", ".join(f"{name.split('-')[1]}: {cpu[pid]:.2f}" for name, pid in agents.items()))
@@ -296,12 +308,13 @@ def main(argv=None) -> int:
     ap.add_argument("--topology", choices=("auto", "mesh", "router"), default="auto",
                     help=f"Zenoh topology: peer mesh, one router, or auto (mesh up to {ROUTER_ABOVE} vehicles)")
     ap.add_argument("--keep-logs", metavar="DIR", help="on a failed run, copy the processes' logs to DIR")
+    ap.add_argument("--sim-numba", action="store_true", help="the sims' inner loop numba-compiled (the 'fast' extra)")
     ap.add_argument("--json", action="store_true")
     a = ap.parse_args(argv)
     try:
         res = run(a.vehicles, a.rate, a.duration, a.port_offset,
                   log=None if a.json else (lambda m: print(f"[bench.scale] {m}", file=sys.stderr, flush=True)),
-                  error_s=a.error_s, topology=a.topology, keep_logs=a.keep_logs)
+                  error_s=a.error_s, topology=a.topology, keep_logs=a.keep_logs, sim_numba=a.sim_numba)
     except (RunAborted, RuntimeError) as e:
         print(f"bench.scale: {a.vehicles} vehicles at {a.rate:g} Hz did not fly: {e}", file=sys.stderr)
         return 1

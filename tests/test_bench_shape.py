@@ -38,7 +38,7 @@ def test_scale_shape(n, topology):
              "--topology", topology, timeout=90.0)
     assert set(r) == {"vehicles", "rate_hz", "duration_s", "achieved_rate_hz", "deadline_miss_fraction",
                       "state_age_ms", "e2e_latency_ms", "cpu_percent", "rss_mb", "zenoh_baseline_us",
-                      "formation_error_final_m", "topology", "router_cpu_percent"}
+                      "formation_error_final_m", "topology", "router_cpu_percent", "sim_kernel"}
     assert r["topology"] == topology and (r["router_cpu_percent"] is None) == (topology == "mesh")
     assert set(r["achieved_rate_hz"]) == {"min", "p50"} and set(r["state_age_ms"]) == {"p50", "p99", "max"}
     assert set(r["e2e_latency_ms"]) == {"p50", "p99"}

@@ -43,11 +43,7 @@ def cmd_launch(args) -> int:
         return _fail("--workers splits the lockstep run (--inproc) over processes; add --inproc")
     kw = dict(scenario=args.scenario, out=args.out, speed=args.speed, inproc=args.inproc, overrides=tuple(args.set),
               force=args.force, overwrite=args.overwrite, port_offset=args.port_offset, quiet=args.quiet,
-              secure=args.secure, router=args.router)
-    if args.inproc:
-        from launcher.inproc import InProcLaunchOptions
-
-        return run_launch(InProcLaunchOptions(**kw, workers=args.workers))
+              secure=args.secure, router=args.router, workers=args.workers)
     return run_launch(LaunchOptions(**kw))
 
 

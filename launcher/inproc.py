@@ -13,7 +13,6 @@ agent ticks once at that instant. Deterministic, and far faster than real time.
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
 from pathlib import Path
 
 import msgpack
@@ -24,20 +23,12 @@ from agent.clock import ManualClock
 from agent.loop import Agent
 from agent.mavlink_link import MavlinkLink, link_frame_options
 from agent.scenario import Scenario
-from launcher.launch import LaunchOptions
 from launcher.sequence import Sequencer, Timeline
 from sim.autopilot import SimAutopilot
 from sim.config import load_sim_config
 from sim.transport import MemoryTransport
 
 T0_S = 1000.0  # the lockstep run clock starts here (any value; not 0, so no "unset" look-alike)
-
-
-@dataclass(frozen=True)
-class InProcLaunchOptions(LaunchOptions):
-    """LaunchOptions plus the lockstep's worker count (`--inproc --workers K`); run_launch hands opts through."""
-
-    workers: int = 1
 
 
 def add_vehicle(sc: Scenario, scenario_file: Path, v, hub: MemoryHub, clock, sims: list, agents: list) -> None:
@@ -155,7 +146,7 @@ def run_inproc(sc: Scenario, out: Path, opts, view) -> Timeline:
     from launcher.recorder import InProcessRecorder
 
     with InProcessRecorder(out / "log.mcap", out / "scenario.toml") as rec:
-        fleet = make_fleet(sc, out / "scenario.toml", rec, getattr(opts, "workers", 1))
+        fleet = make_fleet(sc, out / "scenario.toml", rec, opts.workers)
         try:
             seq = Sequencer(sc, fleet, on_tick=view.update_fn(fleet), poll_s=0.1)
             timeline = seq.run()

@@ -49,6 +49,7 @@ class LaunchOptions:
     quiet: bool = False
     secure: str | None = None  # fleet keys folder: mTLS + access control through a fleet router
     router: bool = False  # every session a client of one local `formation router` instead of a peer mesh
+    workers: int = 1  # --inproc: the lockstep run split over this many processes (launcher/inproc_workers.py)
     extra_agent_args: tuple[str, ...] = field(default_factory=tuple)
 
 

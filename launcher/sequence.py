@@ -4,7 +4,8 @@
     -> all LANDED
 
 Every command is acknowledged: agents echo its id in their status; a command without every ack within
-1 s (run clock) is sent again (same id, so agents that already have it ignore the copy).
+1 s (run clock, and at least 1 s of wall time when the run clock is faster) is sent again (same id, so agents
+that already have it ignore the copy).
 """
 
 from __future__ import annotations
@@ -111,10 +112,14 @@ class Sequencer:
         targets = list(self.ids if targets is None else targets)
         c = self.fleet.send(cmd, **fields)
         self.timeline.events.append(f"{self.fleet.now():.2f} {cmd}")
+        # Acks cross a real network in wall time (TCP retransmissions on a lossy link take hundreds of ms): on a run
+        # clock faster than real time each try still waits at least ACK_TIMEOUT_S of wall time.
+        speed = getattr(getattr(self.fleet, "clock", None), "speed", 1.0)
+        try_s = ACK_TIMEOUT_S * max(1.0, speed)
         for _ in range(5):
             try:
                 self.wait_until(f"acks of {cmd}", lambda s: all(s.get(i, {}).get("ack") == c.cid for i in targets),
-                                ACK_TIMEOUT_S, interruptible=False)
+                                try_s, interruptible=False)
                 if cmd == "start":  # a refused start (e.g. clocks out of sync) must stop the run, loudly
                     statuses, _ = self.fleet.snapshot()
                     refused = [(i, str(statuses[i].get("ack_result", ""))) for i in targets

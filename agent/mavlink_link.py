@@ -207,24 +207,31 @@ class MavlinkLink:
         if f is None or (self.autopilot_seen and src != self.target_system):
             return
         if msg_id == mav.MAVLINK_MSG_ID_LOCAL_POSITION_NED:
-            _, x, y, z, vx, vy, vz = f
-            if self.plane is None and _finite(x, y, z, vx, vy, vz):
-                o = self.origin
-                self.p_world = (o[0] + y, o[1] + x, o[2] - z)
-                self.v_world = (vy, vx, -vz)
-                self.t_pos = now
+            self._on_local_position(f[1], f[2], f[3], f[4], f[5], f[6], now)
         elif msg_id == mav.MAVLINK_MSG_ID_ATTITUDE_QUATERNION:
-            q = (f[1], f[2], f[3], f[4])
-            if _finite(*q):
-                self.q_world = q_ned_frd_to_enu_flu(q)
-                self.t_att = now
+            self._on_attitude((f[1], f[2], f[3], f[4]), now)
         elif msg_id == mav.MAVLINK_MSG_ID_EXTENDED_SYS_STATE:
             self.landed_state = f[1]
         elif msg_id == mav.MAVLINK_MSG_ID_GLOBAL_POSITION_INT:
-            _, lat, lon, alt, _rel, vx, vy, vz, _hdg = f
-            if self.plane is not None and (lat or lon):  # 0, 0: no fix yet
-                self.p_world, self.v_world = global_position_int_to_world(self.plane, lat, lon, alt, vx, vy, vz)
-                self.t_pos = now
+            self._on_global_position(f[1], f[2], f[3], f[5], f[6], f[7], now)
+
+    # The telemetry handlers both receive paths (`_handle`, `_handle_fast`) share.
+    def _on_local_position(self, x: float, y: float, z: float, vx: float, vy: float, vz: float, now: float) -> None:
+        if self.plane is None and _finite(x, y, z, vx, vy, vz):
+            o = self.origin
+            self.p_world = (o[0] + y, o[1] + x, o[2] - z)
+            self.v_world = (vy, vx, -vz)
+            self.t_pos = now
+
+    def _on_attitude(self, q: Quat, now: float) -> None:
+        if _finite(*q):
+            self.q_world = q_ned_frd_to_enu_flu(q)
+            self.t_att = now
+
+    def _on_global_position(self, lat: int, lon: int, alt: int, vx: int, vy: int, vz: int, now: float) -> None:
+        if self.plane is not None and (lat or lon):  # 0, 0: no fix yet
+            self.p_world, self.v_world = global_position_int_to_world(self.plane, lat, lon, alt, vx, vy, vz)
+            self.t_pos = now
 
     def _handle(self, m, now: float) -> None:
         mid = m.get_msgId()
@@ -250,21 +257,11 @@ class MavlinkLink:
         if self.autopilot_seen and m.get_srcSystem() != self.target_system:
             return
         if mid == mav.MAVLINK_MSG_ID_GLOBAL_POSITION_INT:
-            if self.plane is not None and (m.lat or m.lon):  # 0, 0: no fix yet
-                self.p_world, self.v_world = global_position_int_to_world(self.plane, m.lat, m.lon, m.alt,
-                                                                          m.vx, m.vy, m.vz)
-                self.t_pos = now
+            self._on_global_position(m.lat, m.lon, m.alt, m.vx, m.vy, m.vz, now)
         elif mid == mav.MAVLINK_MSG_ID_LOCAL_POSITION_NED:
-            if self.plane is None and _finite(m.x, m.y, m.z, m.vx, m.vy, m.vz):
-                o = self.origin
-                self.p_world = (o[0] + m.y, o[1] + m.x, o[2] - m.z)
-                self.v_world = (m.vy, m.vx, -m.vz)
-                self.t_pos = now
+            self._on_local_position(m.x, m.y, m.z, m.vx, m.vy, m.vz, now)
         elif mid == mav.MAVLINK_MSG_ID_ATTITUDE_QUATERNION:
-            q = (m.q1, m.q2, m.q3, m.q4)
-            if _finite(*q):
-                self.q_world = q_ned_frd_to_enu_flu(q)
-                self.t_att = now
+            self._on_attitude((m.q1, m.q2, m.q3, m.q4), now)
         elif mid == mav.MAVLINK_MSG_ID_EXTENDED_SYS_STATE:
             self.landed_state = m.landed_state
         elif mid == mav.MAVLINK_MSG_ID_COMMAND_ACK:

@@ -109,6 +109,7 @@ class Agent:
         self.ack: str | None = None
         self.ack_result = ""
         self._seen_cids: set[str] = set()
+        self._late_results: dict[str, str] = {}  # cid -> result of a command adopted by late join, not yet acked
         self.saturated_ticks = 0
         self.last_command = None  # last controller Command
         self._last_ctrl_t: float | None = None
@@ -185,12 +186,21 @@ class Agent:
     # ------------------------------------------------------------------------------------ commands
 
     def handle_command(self, cmd: wire.Command, now: float, *, late: bool = False) -> None:
-        if cmd.cid in self._seen_cids or not cmd.for_vehicle(self.vid):
+        if not cmd.for_vehicle(self.vid):
+            return
+        if cmd.cid in self._seen_cids:
+            # The live copy of a command first adopted through the late-join query (its reply can overtake the
+            # broadcast on a lossy link): acknowledge it now, or the operator never sees this agent's ack.
+            if not late and cmd.cid in self._late_results:
+                self.ack, self.ack_result = cmd.cid, self._late_results.pop(cmd.cid)
+                self._status_now = True
             return
         self._seen_cids.add(cmd.cid)
         self._commanded = True
         result = self._apply(cmd, now)
-        if not late:
+        if late:
+            self._late_results[cmd.cid] = result
+        else:
             self.ack, self.ack_result = cmd.cid, result
         if result == "ok" and cmd.cmd != "goto":
             self.last_cmd = cmd

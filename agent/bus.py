@@ -10,7 +10,10 @@ fleet is in (it queries `formation/<fleet>/vehicle/*/lastcmd` at start and adopt
 
 QoS. State: congestion DROP (a late sample is worthless: latest-value semantics; the subscriber side keeps
 a bounded deque), express (no batching), priority REAL_TIME (above everything else). Status: DROP, priority
-DATA (it is repeated every 0.5 s, so a dropped one, ack included, is repaired by the next). Commands
+DATA (it is repeated every 0.5 s, so a dropped one is repaired by the next); except the status that answers a
+command or announces a new phase ("urgent"): BLOCK, express, INTERACTIVE_HIGH, the commands' own QoS, through
+a second publisher on the same key. On a saturated machine DROP / DATA statuses went missing for seconds, and
+the operator gave up on acks the agents had sent (32-48 vehicles on 2 cores). Commands
 (agent.command): RELIABLE + BLOCK, priority INTERACTIVE_HIGH, acknowledged through the status. Logs and
 bulk traffic of other tools should stay at DATA_LOW or BACKGROUND.
 
@@ -57,6 +60,7 @@ def clock_key(fleet: str, vid: int | str) -> str:
 
 STATE_QOS = {"congestion": "DROP", "express": True, "priority": "REAL_TIME"}
 STATUS_QOS = {"congestion": "DROP", "express": False, "priority": "DATA"}
+URGENT_STATUS_QOS = {"congestion": "BLOCK", "express": True, "priority": "INTERACTIVE_HIGH"}
 CLOCK_PING_TIMEOUT_S = 0.5
 
 
@@ -106,7 +110,9 @@ class Bus(Protocol):
 
     def publish_state(self, data: bytes) -> None: ...
 
-    def publish_status(self, data: bytes) -> None: ...
+    def publish_status(self, data: bytes, urgent: bool = False) -> None:
+        """urgent: the status answers a command or announces a phase; it must not be dropped."""
+        ...
 
     def drain_states(self) -> list[tuple[int, float, bytes]]:
         """(parent id, receive run time, payload) received since the last call, oldest first."""
@@ -201,6 +207,9 @@ class ZenohBus:
                                                    express=True, priority=zenoh.Priority.REAL_TIME)
         self.pub_status = session.declare_publisher(status_key(fleet, vid), congestion_control=cc.DROP,
                                                     express=False, priority=zenoh.Priority.DATA)
+        self.pub_status_urgent = session.declare_publisher(
+            status_key(fleet, vid), congestion_control=cc.BLOCK, express=True,
+            priority=zenoh.Priority.INTERACTIVE_HIGH)
         self.token = session.liveliness().declare_token(alive_key(fleet, vid))
         self.subs = []
         for p in self.parents:
@@ -261,8 +270,8 @@ class ZenohBus:
     def publish_state(self, data: bytes) -> None:
         self.pub_state.put(data)
 
-    def publish_status(self, data: bytes) -> None:
-        self.pub_status.put(data)
+    def publish_status(self, data: bytes, urgent: bool = False) -> None:
+        (self.pub_status_urgent if urgent else self.pub_status).put(data)
 
     @property
     def _states(self) -> list[tuple[int, float, bytes]]:
@@ -307,7 +316,8 @@ class ZenohBus:
 
     def close(self) -> None:
         """Undeclare everything (the session itself is closed by its `with` block)."""
-        for x in [*self.subs, self.queryable, self.clock_queryable, self.token, self.pub_state, self.pub_status]:
+        for x in [*self.subs, self.queryable, self.clock_queryable, self.token, self.pub_state, self.pub_status,
+                  self.pub_status_urgent]:
             try:
                 x.undeclare()
             except Exception:  # already closed with the session
@@ -392,7 +402,7 @@ class MemoryBus:
         if not self.closed:
             self.hub._put(state_key(self.fleet, self.vid), self.vid, data)
 
-    def publish_status(self, data: bytes) -> None:
+    def publish_status(self, data: bytes, urgent: bool = False) -> None:
         if not self.closed:
             self.hub._put(status_key(self.fleet, self.vid), self.vid, data)
 

@@ -179,9 +179,9 @@ class Agent:
             self._step_vehicle(now)
         self.stats.tick(now)
         if now >= self._next_status_t or self._status_now:
+            urgent, self._status_now = self._status_now, False
             self._next_status_t = now + STATUS_PERIOD_S
-            self._status_now = False
-            self.bus.publish_status(wire.encode_status(self.status(now)))
+            self.bus.publish_status(wire.encode_status(self.status(now)), urgent=urgent)
 
     # ------------------------------------------------------------------------------------ commands
 

@@ -15,6 +15,11 @@ from agent import wire
 from agent.bus import cmd_key, vid_from_key, zenoh_config
 
 
+def _t(status: dict) -> float:
+    t = status.get("t")
+    return float(t) if isinstance(t, (int, float)) else float("-inf")
+
+
 class Operator:
     """One Zenoh session watching `formation/<fleet>/vehicle/*/{status,state}` and publishing on `cmd`."""
 
@@ -42,7 +47,10 @@ class Operator:
         m = wire.decode_status(sample.payload.to_bytes())
         if m is not None and m["id"] == vid_from_key(str(sample.key_expr)):
             with self._lock:
-                self.statuses[m["id"]] = m
+                # Keep the newest: an urgent status (BLOCK, higher priority) can overtake an older DATA one.
+                prev = self.statuses.get(m["id"])
+                if prev is None or not _t(m) < _t(prev):
+                    self.statuses[m["id"]] = m
 
     def _on_state(self, sample) -> None:
         try:

@@ -33,6 +33,20 @@ def wait_for(pred, timeout_s: float, poll_s: float = 0.05) -> bool:
     return pred()
 
 
+def describe(pids: list[int]) -> str:
+    """pid, state and command line of each process (for a failure message that names the survivors)."""
+    out = []
+    for pid in pids:
+        try:
+            cmd = Path(f"/proc/{pid}/cmdline").read_bytes().replace(b"\0", b" ").decode(errors="replace")
+            state = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()[0]
+            wchan = Path(f"/proc/{pid}/wchan").read_text()
+        except OSError:
+            continue
+        out.append(f"{pid} [{state} {wchan}] {cmd[:160]}")
+    return "; ".join(out)
+
+
 def kill_all(marker: str) -> None:
     for pid in pids_with(marker):
         try:

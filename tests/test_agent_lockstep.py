@@ -215,6 +215,24 @@ def test_late_agent_joins_the_fleet_in_formation():
     assert f.tracking_error(3) < 0.1
 
 
+def test_late_joiner_acks_the_live_copy_of_a_command_its_query_adopted_first():
+    """On a lossy link the query's reply can overtake the broadcast: the late agent adopts the command from the
+    reply, then the live copy arrives; the operator waits for an ack of the live command, so it must get one."""
+    f = Fleet(ids=[1, 2])
+    f.run(0.5)
+    c = f.cmd("takeoff")  # agents 1 and 2 hear it live; agent 3 is not up yet
+    f.run(0.2)
+    a3 = f.add(3)
+    f.run_until(lambda: a3.phase == "TAKEOFF", 1.0)  # adopted from the fleet's last-command replies
+    assert a3.last_cmd.cid == c.cid and a3.ack is None  # a late adoption is not an ack of anything
+    f.buses[3]._cmds.append(wire.encode_command(c))  # the broadcast, overtaken on the way, arrives now
+    f.step()
+    assert a3.ack == c.cid and a3.ack_result == "ok" and a3.phase == "TAKEOFF"
+    f.buses[3]._cmds.append(wire.encode_command(c))  # a resend of the same command changes nothing
+    f.step()
+    assert a3.ack == c.cid and a3.phase == "TAKEOFF"
+
+
 def test_real_leader_eq14_and_orbiting_followers():
     """exp2: a leader vehicle flying the shuttle with eq. 14, followers orbiting it (time-varying slots)."""
     sc = load_scenario(Path(__file__).parent.parent / "scenarios" / "exp2-orbit.toml", ["fleet=exp2lockstep"])

@@ -14,7 +14,7 @@ from pathlib import Path
 import pytest
 import zenoh
 
-from agent.bus import STATE_QOS, STATUS_QOS, ZenohBus, zenoh_config
+from agent.bus import STATE_QOS, STATUS_QOS, URGENT_STATUS_QOS, ZenohBus, zenoh_config
 from agent.clock import RunClock
 from agent.command import send_command
 from agent.loop import Agent
@@ -52,6 +52,11 @@ def test_publisher_settings():
             assert int(st.priority) < int(ss.priority) < int(zenoh.Priority.DATA_LOW)
             assert STATE_QOS == {"congestion": "DROP", "express": True, "priority": "REAL_TIME"}
             assert STATUS_QOS["priority"] == "DATA"
+            # the status that answers a command: never dropped, the commands' own priority
+            su = bus.pub_status_urgent
+            assert su.congestion_control == zenoh.CongestionControl.BLOCK
+            assert su.priority == zenoh.Priority.INTERACTIVE_HIGH
+            assert URGENT_STATUS_QOS == {"congestion": "BLOCK", "express": True, "priority": "INTERACTIVE_HIGH"}
         finally:
             bus.close()
 

@@ -19,7 +19,7 @@ import pytest
 from launcher.logfile import read_log
 from launcher.sequence import Sequencer
 from tests.netns import ProcFleet
-from tests.procutil import kill_all, pids_with, wait_for
+from tests.procutil import describe, kill_all, pids_with, wait_for
 
 ROOT = Path(__file__).resolve().parents[1]
 SHORT = ROOT / "tests" / "scenarios" / "short-triangle.toml"
@@ -262,7 +262,7 @@ def test_launcher_kill_mid_formation_no_orphans_and_log_reads_back(tmp_path):
         p.send_signal(signal.SIGKILL)
         t_kill = time.time()
         p.wait(timeout=10)
-        assert wait_for(lambda: not pids_with(marker), 10.0), f"orphans: {pids_with(marker)}"
+        assert wait_for(lambda: not pids_with(marker), 10.0), f"orphans: {describe(pids_with(marker))}"
         last_t, truncated, n = _last_state_t(out)
         log = read_log(out / "log.mcap")
         lost_wall_s = (run_clock_of(log).now() - (time.time() - t_kill) * SPEED - last_t) / SPEED

@@ -18,14 +18,16 @@ the operator gave up on acks the agents had sent (32-48 vehicles on 2 cores). Co
 bulk traffic of other tools should stay at DATA_LOW or BACKGROUND.
 
 A vehicle hears its neighbourhood, not the fleet: it subscribes only to its parents' state keys and
-liveliness tokens (plus the command key). Zenoh callbacks never block: they append (receive time, bytes)
-to bounded deques (latest-value semantics; the oldest falls off) that the control loop drains each tick.
+liveliness tokens (plus the command key). Parents' states reach Python through a ring per parent (Zenoh
+keeps the newest STATE_RING) and a pump thread; the other callbacks never block. Both append (receive time,
+bytes) to bounded deques (latest-value semantics; the oldest falls off) that the control loop drains each tick.
 """
 
 from __future__ import annotations
 
 import json
 import math
+import threading
 from collections import deque
 from collections.abc import Callable, Iterable
 from typing import Protocol
@@ -35,6 +37,7 @@ import msgpack
 from agent.clock import Clock
 
 INBOX = 8  # samples kept per parent between two ticks: only the newest valid one is used
+STATE_RING = 4  # samples Zenoh holds per parent until the pump thread takes them (the oldest falls off)
 CMD_INBOX = 64
 
 
@@ -212,8 +215,15 @@ class ZenohBus:
             priority=zenoh.Priority.INTERACTIVE_HIGH)
         self.token = session.liveliness().declare_token(alive_key(fleet, vid))
         self.subs = []
+        self._pumps: list[threading.Thread] = []
         for p in self.parents:
-            self.subs.append(session.declare_subscriber(state_key(fleet, p), self._on_state_cb(p)))
+            # A ring (the newest STATE_RING samples, in Rust) drained by a pump thread, not a callback: zenoh-python
+            # runs callbacks from an unbounded queue, and a consumer starved of CPU then reads samples seconds old
+            # (measured: 2.9 s after 4 s of a 1 kHz stream into a 4 ms consumer; 8-14 ms through a ring of 8).
+            sub = session.declare_subscriber(state_key(fleet, p), zenoh.handlers.RingChannel(STATE_RING))
+            self.subs.append(sub)
+            self._pumps.append(threading.Thread(target=self._pump_states, args=(p, sub.handler), daemon=True,
+                                                name=f"state-{p}"))
             self.subs.append(session.liveliness().declare_subscriber(alive_key(fleet, p), self._on_alive,
                                                                      history=True))
         self.subs.append(session.declare_subscriber(cmd_key(fleet), self._on_cmd))
@@ -221,15 +231,20 @@ class ZenohBus:
         self._clock_replies: deque[tuple[int, float, bytes, float]] = deque(maxlen=64)
         self.clock_queryable = session.declare_queryable(
             clock_key(fleet, vid), zenoh.handlers.Callback(self._on_clock_query, indirect=False))
+        for t in self._pumps:
+            t.start()
+
+    def _pump_states(self, parent: int, ring) -> None:
+        """One parent's state samples from its ring into its inbox, stamped with the time they reach Python."""
+        states, now, closed = self._inboxes[parent], self.clock.now, self._z.ZError
+        try:
+            while True:
+                sample = ring.recv()  # blocks without the GIL; raises once the subscriber is undeclared
+                states.append((parent, now(), sample.payload.to_bytes()))
+        except closed:
+            return
 
     # Callbacks run on Zenoh's threads: only take bytes and append (deque.append is atomic under the GIL).
-    def _on_state_cb(self, parent: int) -> Callable:
-        states, clock = self._inboxes[parent], self.clock
-
-        def cb(sample) -> None:
-            states.append((parent, clock.now(), sample.payload.to_bytes()))
-
-        return cb
 
     def _on_alive(self, sample) -> None:
         vid = vid_from_key(str(sample.key_expr))
@@ -323,6 +338,8 @@ class ZenohBus:
             except Exception:  # already closed with the session
                 pass
         self.subs = []
+        for t in self._pumps:  # their rings are closed now: each returns from recv() at once
+            t.join(timeout=1.0)
 
 
 # ------------------------------------------------------------------------------------------------ memory

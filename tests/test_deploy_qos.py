@@ -95,6 +95,39 @@ def test_latest_value_state_subscriber_never_grows():
             child.close()
 
 
+class _SlowClock(RunClock):
+    """A child starved of CPU: every sample costs it 4 ms to take in (the pump thread stamps it with now())."""
+
+    def now(self) -> float:
+        time.sleep(0.004)
+        return super().now()
+
+
+def test_a_starved_child_reads_its_parents_newest_state_not_a_backlog():
+    """1 kHz of states into a child that takes in 250 a second: it must see the newest ones as the stream goes
+    on, not work through a queue (zenoh-python's callback queue is unbounded: 0.75 s behind after 1 s here)."""
+    fleet = f"q{uuid.uuid4().hex[:6]}"
+    with zenoh.open(zenoh_config()) as s1, zenoh.open(zenoh_config()) as s2:
+        parent = ZenohBus(s1, fleet, 1, [], RunClock())
+        child = ZenohBus(s2, fleet, 2, [1], _SlowClock())
+        try:
+            end = time.monotonic() + 10.0
+            while not parent.pub_state.matching_status.matching and time.monotonic() < end:
+                time.sleep(0.02)
+            behind = []
+            for i in range(1000):
+                parent.publish_state(str(i).encode())
+                time.sleep(0.001)
+                if i % 100 == 99:
+                    got = child.drain_states()
+                    behind.append(i - int(got[-1][2]) if got else None)
+            print(f"\nsamples behind the parent at every 100th: {behind}")
+            assert all(b is not None and b <= 30 for b in behind[2:]), behind
+        finally:
+            parent.close()
+            child.close()
+
+
 @pytest.mark.slow
 def test_every_agent_acks_commands_and_cmd_names_the_silent_and_the_refusals(tmp_path):
     fleet = f"q{uuid.uuid4().hex[:8]}"

@@ -382,6 +382,12 @@ class MemoryHub:
         if key.endswith("/state"):
             self.put_state(src, data)
 
+    def _put_own_state(self, key: str, src: int, data: bytes) -> None:
+        """`_put` of a bus's own state key (MemoryBus.publish_state: known to be a state, no suffix test)."""
+        for tap in self.taps:
+            tap(key, data)
+        self.put_state(src, data)
+
     def put_state(self, src: int, data: bytes) -> None:
         """A state from `src` to the buses that subscribe to it (its children), as Zenoh would deliver it."""
         children = self._children.get(src)
@@ -414,20 +420,34 @@ class MemoryBus:
         self._replies: list[bytes] = []
         self._clock_replies: deque = deque(maxlen=64)
         self.closed = False
+        self._state_key = state_key(self.fleet, vid)  # built once: a state is published every tick
 
     def publish_state(self, data: bytes) -> None:
         if not self.closed:
-            self.hub._put(state_key(self.fleet, self.vid), self.vid, data)
+            self.hub._put_own_state(self._state_key, self.vid, data)
 
     def publish_status(self, data: bytes, urgent: bool = False) -> None:
         if not self.closed:
             self.hub._put(status_key(self.fleet, self.vid), self.vid, data)
 
-    def drain_states(self):
-        return _drain(self._states)
+    # No other thread appends here (delivery is synchronous), so a drain is a copy and a clear; and the inboxes
+    # are empty in most ticks (liveliness, commands, clock replies), which this tells without raising IndexError.
+    @staticmethod
+    def _take(q: deque) -> list:
+        if not q:
+            return []
+        out = list(q)
+        q.clear()
+        return out
 
-    drain_liveliness = ZenohBus.drain_liveliness
-    drain_commands = ZenohBus.drain_commands
+    def drain_states(self):
+        return self._take(self._states)
+
+    def drain_liveliness(self):
+        return self._take(self._alive)
+
+    def drain_commands(self):
+        return self._take(self._cmds)
 
     def set_last_command(self, data: bytes | None) -> None:
         self._last_cmd = data
@@ -446,7 +466,7 @@ class MemoryBus:
                 self._clock_replies.append((p, now, _clock_reply(p, now), now))
 
     def drain_clock_replies(self):
-        return _drain(self._clock_replies)
+        return self._take(self._clock_replies)
 
     def close(self) -> None:
         if not self.closed:

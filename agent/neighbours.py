@@ -107,7 +107,14 @@ class NeighbourTable:
 
     def all_lost(self, now: float) -> bool:
         """True when the vehicle has parents and none is live (a leader / virtual has none: never)."""
-        return bool(self.parents) and all(self.status_of(v, now) == LOST for v in self.parents)
+        if not self.parents:
+            return False
+        lost = self.lost_after_s
+        for par in self.parents.values():  # status_of's test, inline: asked every tick in formation
+            st = par.state
+            if not par.gone and st is not None and not now - st.t > lost:
+                return False
+        return True
 
     def age_stats_ms(self) -> dict[str, float]:
         n = min(self._n_ages, AGE_WINDOW)

@@ -146,22 +146,27 @@ def _num(x: Any) -> bool:
     return isinstance(x, int | float) and not isinstance(x, bool)
 
 
-def _vec(m: dict, key: str, limit: float, rej: Rejections, prefix: str = "") -> Vec3 | None | bool:
-    """A 3-vector within +-limit, or False after counting the reason."""
-    v = m.get(key)
+def _vec_reason(v: Any, limit: float) -> Vec3 | str:
+    """A 3-vector within +-limit, or the reason it is not ("field", "range", "non_finite")."""
     if not isinstance(v, list | tuple) or len(v) != 3:
-        rej.add(prefix + "field")
-        return False
+        return "field"
     x, y, z = v
     if not (_num(x) and _num(y) and _num(z)):
-        rej.add(prefix + "field")
-        return False
+        return "field"
     x, y, z = float(x), float(y), float(z)
     if not (-limit <= x <= limit and -limit <= y <= limit and -limit <= z <= limit):
         # NaN fails every comparison: tell it (and inf) from a finite value out of range
-        rej.add(prefix + ("range" if math.isfinite(x) and math.isfinite(y) and math.isfinite(z) else "non_finite"))
-        return False
+        return "range" if math.isfinite(x) and math.isfinite(y) and math.isfinite(z) else "non_finite"
     return (x, y, z)
+
+
+def _vec(m: dict, key: str, limit: float, rej: Rejections, prefix: str = "") -> Vec3 | None | bool:
+    """A 3-vector within +-limit, or False after counting the reason."""
+    v = _vec_reason(m.get(key), limit)
+    if type(v) is str:
+        rej.add(prefix + v)
+        return False
+    return v
 
 
 def _vec_fast(v: Any, limit: float) -> Vec3 | None:
@@ -175,19 +180,66 @@ def _vec_fast(v: Any, limit: float) -> Vec3 | None:
     return None
 
 
-def _unpack(data: bytes, rej: Rejections, prefix: str = "") -> dict | None:
+def _unpack_reason(data: bytes) -> dict | str:
+    """The v1 message map in data, or the reason it is not one ("decode", "not_map", "version")."""
     try:
         m = msgpack.unpackb(data, raw=False, strict_map_key=False)
     except Exception:  # msgpack raises several types on garbage; all mean the same here
-        rej.add(prefix + "decode")
-        return None
+        return "decode"
     if not isinstance(m, dict):
-        rej.add(prefix + "not_map")
-        return None
+        return "not_map"
     if m.get("ver") != VERSION or isinstance(m.get("ver"), bool):
-        rej.add(prefix + "version")
+        return "version"
+    return m
+
+
+def _unpack(data: bytes, rej: Rejections, prefix: str = "") -> dict | None:
+    m = _unpack_reason(data)
+    if type(m) is str:
+        rej.add(prefix + m)
         return None
     return m
+
+
+def _check_state(key_id: int, data: bytes) -> State | str:
+    """Everything about a state sample that depends on the payload and its key alone: the State, or the reason
+    it is rejected. The same for every receiver (the sequence check against the sender's last accepted sample
+    is each receiver's own: StateValidator.decode)."""
+    m = _unpack_reason(data)
+    if type(m) is str:
+        return m
+    vid = m.get("id")
+    if not isinstance(vid, int) or isinstance(vid, bool) or vid != key_id:
+        return "id"
+    seq, t, phase, run = m.get("seq"), m.get("t"), m.get("phase", ""), m.get("run")
+    if (not isinstance(seq, int) or isinstance(seq, bool) or not _num(t) or not isinstance(phase, str)
+            or (run is not None and (not isinstance(run, int) or isinstance(run, bool)))):
+        return "field"
+    t = float(t)
+    if not math.isfinite(t):
+        return "non_finite"
+    if seq < 0:
+        return "range"
+    p = _vec_fast(m.get("p"), P_MAX_M) or _vec_reason(m.get("p"), P_MAX_M)
+    if type(p) is str:
+        return p
+    v = _vec_fast(m.get("vel"), V_MAX_MPS) or _vec_reason(m.get("vel"), V_MAX_MPS)
+    if type(v) is str:
+        return v
+    a = m.get("acc")
+    if a is not None:
+        a = _vec_fast(a, A_MAX_MPS2) or _vec_reason(a, A_MAX_MPS2)
+        if type(a) is str:
+            return a
+    return State(vid, seq, t, p, v, a, phase, run)  # type: ignore[arg-type]
+
+
+# The last payload checked per sender id and its result (State or reason), shared by every StateValidator of
+# this process. The in-process hub hands one bytes object to all of a sender's children (~2.5 each in the
+# benchmark fleets), so each payload is unpacked and checked once, not once per child. Only an exact `bytes`
+# object is remembered (immutable: the same object is the same payload, and the slot keeps it alive, so its
+# id cannot be reused); over Zenoh every sample is a new object and this is one missed lookup.
+_checked: dict[int, tuple[bytes, State | str]] = {}
 
 
 class StateValidator:
@@ -198,37 +250,17 @@ class StateValidator:
         self._last: dict[int, tuple[int | None, int, float]] = {}
 
     def decode(self, key_id: int, data: bytes) -> State | None:
-        rej = self.rejected
-        m = _unpack(data, rej)
-        if m is None:
+        slot = _checked.get(key_id)
+        if slot is not None and slot[0] is data:
+            st = slot[1]
+        else:
+            st = _check_state(key_id, data)
+            if type(data) is bytes:
+                _checked[key_id] = (data, st)
+        if type(st) is str:
+            self.rejected.add(st)
             return None
-        vid = m.get("id")
-        if not isinstance(vid, int) or isinstance(vid, bool) or vid != key_id:
-            rej.add("id")
-            return None
-        seq, t, phase, run = m.get("seq"), m.get("t"), m.get("phase", ""), m.get("run")
-        if (not isinstance(seq, int) or isinstance(seq, bool) or not _num(t) or not isinstance(phase, str)
-                or (run is not None and (not isinstance(run, int) or isinstance(run, bool)))):
-            rej.add("field")
-            return None
-        t = float(t)
-        if not math.isfinite(t):
-            rej.add("non_finite")
-            return None
-        if seq < 0:
-            rej.add("range")
-            return None
-        p = _vec_fast(m.get("p"), P_MAX_M) or _vec(m, "p", P_MAX_M, rej)
-        if p is False:
-            return None
-        v = _vec_fast(m.get("vel"), V_MAX_MPS) or _vec(m, "vel", V_MAX_MPS, rej)
-        if v is False:
-            return None
-        a = m.get("acc")
-        if a is not None:
-            a = _vec_fast(a, A_MAX_MPS2) or _vec(m, "acc", A_MAX_MPS2, rej)
-            if a is False:
-                return None
+        vid, seq, t, run = st.id, st.seq, st.t, st.run
         last = self._last.get(vid)
         if last is not None:
             lrun, lseq, lt = last
@@ -237,10 +269,10 @@ class StateValidator:
             else:
                 ok = seq > lseq or (run is None and t > lt)  # no run id: lower seq + newer t = restart
             if not ok:
-                rej.add("seq")
+                self.rejected.add("seq")
                 return None
         self._last[vid] = (run, seq, t)
-        return State(vid, seq, t, p, v, a, phase, run)  # type: ignore[arg-type]
+        return st
 
 
 def encode_command(cmd: Command) -> bytes:

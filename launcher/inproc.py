@@ -78,6 +78,7 @@ class InProcFleet(LockstepIO):
         self.statuses: dict[int, dict] = {}
         self.states: dict[int, dict] = {}
         self._state_bytes: dict[int, bytes] = {}
+        self._keys: dict[str, tuple[int | None, bool, bool]] = {}  # key -> (vid, is a state, is a status)
         self.recorder = recorder
         self.hub.taps.append(self._tap)
         self.sims: list[SimAutopilot] = []
@@ -88,18 +89,20 @@ class InProcFleet(LockstepIO):
         self.next_tick_t = T0_S
 
     def _tap(self, key: str, data: bytes) -> None:
-        now = self.clock.now()
         if self.recorder is not None:
-            self.recorder.write(key, data, now)
-        vid = vid_from_key(key)
+            self.recorder.write(key, data, self.clock.now())
+        kv = self._keys.get(key)
+        if kv is None:  # a handful of keys, each put 50-100 times a second: parsed once
+            kv = self._keys[key] = (vid_from_key(key), key.endswith("/state"), key.endswith("/status"))
+        vid, is_state, is_status = kv
         if vid is None:
             return
-        if key.endswith("/status"):
+        if is_state:
+            self._state_bytes[vid] = data  # decoded when someone looks (snapshot), not 50-100 times a second
+        elif is_status:
             m = wire.decode_status(data)
             if m is not None:
                 self.statuses[vid] = m
-        elif key.endswith("/state"):
-            self._state_bytes[vid] = data  # decoded when someone looks (snapshot), not 50-100 times a second
 
     # FleetIO
 

@@ -109,6 +109,49 @@ def test_never_raises_on_garbage(data):
     wire.decode_status(data)
 
 
+def test_one_payload_is_checked_once_and_judged_by_each_receiver(monkeypatch):
+    """The in-memory hub hands one bytes object to every child: it is unpacked once, while sequence checks and
+    counters stay each receiver's own."""
+    calls = []
+    check = wire._check_state
+    monkeypatch.setattr(wire, "_check_state", lambda k, d: calls.append(k) or check(k, d))
+    a, b, c = wire.StateValidator(), wire.StateValidator(), wire.StateValidator()
+    assert a.decode(3, good(seq=9, t=101.0))  # a has seen a newer sample of sender 3
+    data = good(seq=5)
+    sa, sb, sc = a.decode(3, data), b.decode(3, data), c.decode(3, data)
+    assert sa is None and sb is not None and sb is sc  # the same immutable State
+    assert calls == [3, 3]  # the first sample, then the shared one once
+    assert a.rejected.as_dict() == {"seq": 1} and b.rejected.total == 0 and c.rejected.total == 0
+    assert b.decode(3, data) is None and b.rejected.as_dict() == {"seq": 1}  # the same object again: a replay
+    bad = good(p=[float("nan"), 0.0, 0.0])
+    assert a.decode(3, bad) is None and b.decode(3, bad) is None
+    assert a.rejected.as_dict() == {"seq": 1, "non_finite": 1} and b.rejected.as_dict() == {"seq": 1, "non_finite": 1}
+    assert a.decode(4, data) is None and a.rejected.as_dict()["id"] == 1  # the key's id is part of the check
+    assert calls == [3, 3, 3, 4]
+
+
+_payload = st.one_of(
+    st.builds(lambda seq, t, run: good(seq=seq, t=t, run=run), st.integers(-1, 6),
+              st.sampled_from([1.0, 2.0, 3.0, float("nan")]), st.sampled_from([None, 1, 2, "x"])),
+    st.sampled_from([b"\xc1", msgpack.packb([1]), good(id=4), good(p=[1e5, 0.0, 0.0]), good(acc=[1, 2, 3])]),
+)
+
+
+@settings(max_examples=200, deadline=None)
+@given(st.lists(st.tuples(_payload, st.lists(st.integers(0, 2), max_size=4)), max_size=12))
+def test_shared_decode_equals_decoding_a_copy_per_receiver(deliveries):
+    """Each delivery is one payload object handed to some of three receivers: what they accept, the States and
+    every counter are those of receivers that each decode their own copy (which nothing can share)."""
+    shared = [wire.StateValidator() for _ in range(3)]
+    alone = [wire.StateValidator() for _ in range(3)]
+    for data, receivers in deliveries:
+        for r in receivers:
+            assert shared[r].decode(3, data) == alone[r].decode(3, bytes(bytearray(data)))
+    for x, y in zip(shared, alone, strict=True):
+        assert x.rejected.as_dict() == y.rejected.as_dict()
+        assert x._last == y._last
+
+
 def cmd(**kw):
     m = {"ver": 1, "cmd": "start", "cid": "abc", "t": 10.0, "start_t": 12.0}
     m.update(kw)

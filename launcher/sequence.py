@@ -134,7 +134,23 @@ class Sequencer:
                 self.fleet.resend(c)
         statuses, _ = self.fleet.snapshot()
         silent = [i for i in targets if statuses.get(i, {}).get("ack") != c.cid]
-        raise RunAborted(f"no ack of {cmd} from vehicle(s) {', '.join(map(str, silent))}")
+        raise RunAborted(f"no ack of {cmd} from vehicle(s) {', '.join(map(str, silent))}"
+                         + self._last_heard(statuses, silent))
+
+    def _last_heard(self, statuses: dict[int, dict], ids: list[int]) -> str:
+        """How old the silent vehicles' newest statuses are: tells a command that never reached them (a fresh
+        status without the ack) from statuses that stopped coming (an old one)."""
+        now = self.fleet.now()
+        ages = []
+        for i in ids:
+            t = statuses.get(i, {}).get("t")
+            ages.append(now - t if isinstance(t, (int, float)) else None)
+        known = sorted(a for a in ages if a is not None)
+        if not known:
+            return " (no status from any of them)"
+        fresh = sum(1 for a in known if a <= 2.0)
+        return (f" (their newest status {known[0]:.1f}-{known[-1]:.1f} s old: {fresh} of {len(ids)} heard from"
+                f" in the last 2 s{'; ' + str(len(ids) - len(known)) + ' never' if len(known) < len(ids) else ''})")
 
     @staticmethod
     def all_in(ids, phase: str | tuple[str, ...]):

@@ -167,6 +167,26 @@ def test_the_launcher_stops_on_a_refused_start(tmp_path):
     assert Sequencer(load_scenario(path), _FakeFleet("ok")).command("start", start_t=1.0).cid == "cid"
 
 
+class _DeafFleet(_FakeFleet):
+    """Vehicle 2 keeps reporting (its status is fresh) but never acks; vehicle 3's statuses stopped 8 s ago."""
+
+    def snapshot(self):
+        return ({1: {"ack": "cid", "t": self.t}, 2: {"ack": "old", "t": self.t - 0.3},
+                 3: {"ack": "old", "t": self.t - 8.0 if self.t > 8.0 else 0.0}}, {})
+
+
+def test_no_ack_names_the_silent_and_how_long_ago_they_were_heard(tmp_path):
+    path = tmp_path / "s.toml"
+    path.write_text(SCEN.format(fleet="f", bound=20.0, port2=1, port3=2))
+    seq = Sequencer(load_scenario(path), _DeafFleet("ok"))
+    seq.fleet.t = 10.0
+    with pytest.raises(RunAborted) as e:
+        seq.command("takeoff")
+    msg = str(e.value)
+    assert msg.startswith("no ack of takeoff from vehicle(s) 2, 3 (their newest status 0.3-8.0 s old")
+    assert "1 of 2 heard from in the last 2 s" in msg, msg
+
+
 # ------------------------------------------------------------------------------------------- processes
 
 

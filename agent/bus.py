@@ -10,10 +10,11 @@ fleet is in (it queries `formation/<fleet>/vehicle/*/lastcmd` at start and adopt
 
 QoS. State: congestion DROP (a late sample is worthless: latest-value semantics; the subscriber side keeps
 a bounded deque), express (no batching), priority REAL_TIME (above everything else). Status: DROP, priority
-DATA (it is repeated every 0.5 s, so a dropped one is repaired by the next); except the status that answers a
-command or announces a new phase ("urgent"): BLOCK, express, INTERACTIVE_HIGH, the commands' own QoS, through
-a second publisher on the same key. On a saturated machine DROP / DATA statuses went missing for seconds, and
-the operator gave up on acks the agents had sent (32-48 vehicles on 2 cores). Commands
+DATA (it is repeated every 0.5 s, so a dropped one is repaired by the next); the status that answers a command
+or announces a new phase ("urgent") leaves at once through a second publisher on the same key, express at
+INTERACTIVE_HIGH (the commands' priority), still DROP. Never BLOCK from the control loop: with BLOCK, a slow
+consumer anywhere downstream (an operator starved of CPU, 48 vehicles on 2 cores) filled the router's queues and
+then every agent's, and the agents stopped in their status put for 10 s and more. Commands
 (agent.command): RELIABLE + BLOCK, priority INTERACTIVE_HIGH, acknowledged through the status. Logs and
 bulk traffic of other tools should stay at DATA_LOW or BACKGROUND.
 
@@ -63,7 +64,7 @@ def clock_key(fleet: str, vid: int | str) -> str:
 
 STATE_QOS = {"congestion": "DROP", "express": True, "priority": "REAL_TIME"}
 STATUS_QOS = {"congestion": "DROP", "express": False, "priority": "DATA"}
-URGENT_STATUS_QOS = {"congestion": "BLOCK", "express": True, "priority": "INTERACTIVE_HIGH"}
+URGENT_STATUS_QOS = {"congestion": "DROP", "express": True, "priority": "INTERACTIVE_HIGH"}
 CLOCK_PING_TIMEOUT_S = 0.5
 
 
@@ -114,7 +115,7 @@ class Bus(Protocol):
     def publish_state(self, data: bytes) -> None: ...
 
     def publish_status(self, data: bytes, urgent: bool = False) -> None:
-        """urgent: the status answers a command or announces a phase; it must not be dropped."""
+        """urgent: the status answers a command or announces a phase (sent at once, at a higher priority)."""
         ...
 
     def drain_states(self) -> list[tuple[int, float, bytes]]:
@@ -211,7 +212,7 @@ class ZenohBus:
         self.pub_status = session.declare_publisher(status_key(fleet, vid), congestion_control=cc.DROP,
                                                     express=False, priority=zenoh.Priority.DATA)
         self.pub_status_urgent = session.declare_publisher(
-            status_key(fleet, vid), congestion_control=cc.BLOCK, express=True,
+            status_key(fleet, vid), congestion_control=cc.DROP, express=True,
             priority=zenoh.Priority.INTERACTIVE_HIGH)
         self.token = session.liveliness().declare_token(alive_key(fleet, vid))
         self.subs = []

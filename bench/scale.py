@@ -63,6 +63,20 @@ def rss_mb(pid: int) -> float:
     return 0.0
 
 
+def renice_threads(pid: int, nice: int, exclude: set[str] = frozenset()) -> None:
+    """setpriority on every thread of pid: on Linux PRIO_PROCESS with a pid changes that one thread only, and
+    Zenoh's runtime threads (rx, tx, net) exist as soon as a session is open. Not root: nothing changes."""
+    try:
+        tids = [int(t) for t in os.listdir(f"/proc/{pid}/task") if t not in exclude]
+    except OSError:
+        return
+    for tid in tids:
+        try:
+            os.setpriority(os.PRIO_PROCESS, tid, nice)
+        except OSError:
+            return
+
+
 class BenchFleet(MultiProcessFleet):
     """The launcher's multi-process fleet without the recorder, agents with the latency probe on."""
 
@@ -79,11 +93,13 @@ class BenchFleet(MultiProcessFleet):
         clock_args = ["--epoch", repr(self.epoch), "--speed", repr(self.opts.speed)]
         if self.opts.router:
             self._start_router(py, env)
-            try:  # every sample of the fleet passes through it: it must not wait behind 2N vehicle processes
-                os.setpriority(os.PRIO_PROCESS, self.children_by_role["router"][0].pid, ROUTER_NICE)
-            except OSError:  # not root: it runs at the default priority
-                pass
+            # Every sample of the fleet passes through it: it must not wait behind 2N vehicle processes.
+            renice_threads(self.children_by_role["router"][0].pid, ROUTER_NICE)
+        before = set(os.listdir(f"/proc/{os.getpid()}/task"))
         self.operator = Operator(self.sc.fleet, self.clock, self.sc.network, watch_states=False)
+        # The operator stands in for a ground station on its own computer: its Zenoh threads (only those: the
+        # vehicles are spawned from this main thread and inherit its priority) must not starve behind the fleet.
+        renice_threads(os.getpid(), ROUTER_NICE, exclude=before)
         off = self.opts.port_offset
         for v in self.sc.vehicles:
             n = v.id - 1

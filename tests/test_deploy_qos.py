@@ -52,11 +52,11 @@ def test_publisher_settings():
             assert int(st.priority) < int(ss.priority) < int(zenoh.Priority.DATA_LOW)
             assert STATE_QOS == {"congestion": "DROP", "express": True, "priority": "REAL_TIME"}
             assert STATUS_QOS["priority"] == "DATA"
-            # the status that answers a command: never dropped, the commands' own priority
+            # the status that answers a command: at once, at the commands' priority
             su = bus.pub_status_urgent
-            assert su.congestion_control == zenoh.CongestionControl.BLOCK
+            assert su.congestion_control == zenoh.CongestionControl.DROP  # never BLOCK in the control loop
             assert su.priority == zenoh.Priority.INTERACTIVE_HIGH
-            assert URGENT_STATUS_QOS == {"congestion": "BLOCK", "express": True, "priority": "INTERACTIVE_HIGH"}
+            assert URGENT_STATUS_QOS == {"congestion": "DROP", "express": True, "priority": "INTERACTIVE_HIGH"}
         finally:
             bus.close()
 

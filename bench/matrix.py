@@ -22,9 +22,10 @@ import time
 from pathlib import Path
 
 # (vehicles, control rate Hz, Zenoh topology): the peer mesh where it is the launcher's default, one router where
-# the mesh's N^2 links cost more than the extra hop (16 at 100 Hz is measured both ways).
+# the mesh's N^2 links cost more than the extra hop (16 at 100 Hz is measured both ways). 48 vehicles at 50 Hz want
+# ~290 % of this 2-core machine and do not fly (docs/PERFORMANCE.md); they are measured at 20 Hz.
 SCALE = [(4, 100, "mesh"), (8, 100, "mesh"), (16, 100, "mesh"), (16, 100, "router"), (4, 50, "mesh"),
-         (8, 50, "mesh"), (16, 50, "mesh"), (32, 50, "router"), (48, 50, "router")]
+         (8, 50, "mesh"), (16, 50, "mesh"), (32, 50, "router"), (48, 20, "router")]
 SCALE_WINDOW_S = 10.0
 INPROC = [1, 16, 64]
 INPROC_WORKERS = [1, 2]

@@ -286,25 +286,28 @@ def _sleep_until(fleet, t: float) -> None:
 
 
 def _final_error(fleet, sc, plan, start_t: float, seconds: float) -> float | None:
-    """Mean over 10 Hz samples of the max edge error, from the vehicles' latest published states."""
+    """Mean over 10 Hz samples of the max edge error, from the vehicles' latest published states.
+
+    The states come through a ring drained every sample, not a callback: under saturation zenoh-python's
+    callback queue falls behind, and the error would be computed from positions seconds old."""
     import msgpack
+    import zenoh
 
     latest: dict[int, tuple] = {}
-
-    def cb(sample) -> None:
-        try:
-            m = msgpack.unpackb(sample.payload.to_bytes())
-            latest[int(m["id"])] = tuple(m["p"])
-        except Exception:
-            pass
-
-    sub = fleet.operator._session.declare_subscriber(f"formation/{sc.fleet}/vehicle/*/state", cb)
+    sub = fleet.operator._session.declare_subscriber(f"formation/{sc.fleet}/vehicle/*/state",
+                                                      zenoh.handlers.RingChannel(8 * len(sc.vehicles)))
     try:
         time.sleep(0.2)
         errs = []
         end = time.monotonic() + seconds
         while time.monotonic() < end:
-            e = edge_errors_now(sc, plan, dict(latest), fleet.now() - start_t)
+            while (sample := sub.try_recv()) is not None:
+                try:
+                    m = msgpack.unpackb(sample.payload.to_bytes())
+                    latest[int(m["id"])] = tuple(m["p"])
+                except Exception:
+                    pass
+            e = edge_errors_now(sc, plan, latest, fleet.now() - start_t)
             if len(e) == len(sc.edges):
                 errs.append(max(x[2] for x in e))
             time.sleep(0.1)

@@ -38,10 +38,6 @@ from sim.telemetry import Telemetry
 _PN, _PE, _PD, _VN, _VE, _VD = kernel.PN, kernel.PE, kernel.PD, kernel.VN, kernel.VE, kernel.VD
 _QW, _QX, _QY, _QZ, _ON_GROUND = kernel.QW, kernel.QX, kernel.QY, kernel.QZ, kernel.ON_GROUND
 _ACC_N, _ACC_E, _ACC_D = kernel.ACC_N, kernel.ACC_E, kernel.ACC_D
-_U_RSPX, _U_RSPY, _U_RSPZ = kernel.U_RSPX, kernel.U_RSPY, kernel.U_RSPZ
-# `advance` fills the kernel inputs u with one slice assignment in this order.
-assert (kernel.U_QW, kernel.U_QX, kernel.U_QY, kernel.U_QZ, kernel.U_THRUST, kernel.U_YAWFF, kernel.U_DIRECT,
-        kernel.U_LANDED, kernel.U_RSPX, kernel.U_RSPY, kernel.U_RSPZ) == tuple(range(kernel.NU))
 
 
 @dataclass(frozen=True)
@@ -96,7 +92,6 @@ class SimAutopilot:
         self.yaw_rate_ff = 0.0
         self.rates_direct = None  # body-rate setpoint that bypasses the attitude loop
         self.rsp = (0.0, 0.0, 0.0)
-        self._u = kernel.new_vector(kernel.NU)  # inner-loop inputs (sim.kernel.inner)
         self.motors_on = False
         self.thrust_limited = False
         self.rejected_setpoints = 0
@@ -123,10 +118,9 @@ class SimAutopilot:
 
     def _advance(self, t_s: float, receive: bool) -> None:
         if receive:
-            handle = self.telemetry.handle
+            handle, values = self.telemetry.handle, self.telemetry.handlers.values
             for link in self.links:
-                for msg in link.receive():
-                    handle(link, msg)
+                link.receive_into(handle, values)
         last = math.floor((t_s - self.t0_s) / self.dt + 1e-9)
         k = self.step_index
         if k >= last:
@@ -134,8 +128,8 @@ class SimAutopilot:
         plant = self.plant
         dt = self.dt
         n_att, n_pos = self.n_att, self.n_pos
-        u = self._u
         inner = kernel.inner
+        xp, pp, xr, pr, pa = plant.x, plant.params, self.rate.x, self.rate.params, self.att.params
         while k < last:
             if k % n_pos == 0:
                 self.step_index = k
@@ -152,13 +146,10 @@ class SimAutopilot:
             # steps, rate loop and physics every step); the outer loop's targets are constant meanwhile.
             q = self.q_sp
             rsp = self.rsp
-            # All inputs in one slice assignment (a float64 array takes eleven item stores at ~0.1 us each).
-            u[:] = (q[0], q[1], q[2], q[3], self.thrust_sp, self.yaw_rate_ff,
-                    0.0 if self.rates_direct is None else 1.0, 1.0 if self.commander.landed else 0.0,
-                    rsp[0], rsp[1], rsp[2])
-            k = inner(plant.x, plant.params, self.rate.x, self.rate.params, self.att.params, u, k,
-                      min(last, (k // n_pos + 1) * n_pos), n_att, dt)
-            self.rsp = (float(u[_U_RSPX]), float(u[_U_RSPY]), float(u[_U_RSPZ]))
+            k, r0, r1, r2 = inner(xp, pp, xr, pr, pa, q[0], q[1], q[2], q[3], self.thrust_sp, self.yaw_rate_ff,
+                                  self.rates_direct is not None, self.commander.landed, rsp[0], rsp[1], rsp[2], k,
+                                  min(last, (k // n_pos + 1) * n_pos), n_att, dt)
+            self.rsp = (r0, r1, r2)
         self.step_index = k
 
     @property

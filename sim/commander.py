@@ -93,6 +93,7 @@ class Commander:
         self.takeoff_target = (NAN, NAN, NAN)
         self.takeoff_alt = params.takeoff_alt_m
         self.last_setpoint = None  # AttitudeSetpoint | LocalSetpoint
+        self._att_request = _IDLE  # the Request of the last attitude setpoint (`request`)
         self.t_setpoint = -math.inf
         self.messages: list[tuple[int, str]] = []  # (MAV_SEVERITY, text) for STATUSTEXT
 
@@ -206,7 +207,11 @@ class Commander:
         if mode == OFFBOARD:
             sp = self.last_setpoint
             if isinstance(sp, AttitudeSetpoint):
-                return Request("attitude", att=sp)
+                # A pure function of the (immutable) setpoint: built once per setpoint, not per outer tick.
+                req = self._att_request
+                if req.att is not sp:
+                    req = self._att_request = Request("attitude", att=sp)
+                return req
             if isinstance(sp, LocalSetpoint):
                 if sp.yaw == sp.yaw:
                     yaw_sp = sp.yaw

@@ -20,6 +20,9 @@ from sim.setpoints import (
     parse_local_target,
 )
 
+# What a handler may raise on a malformed message (counted, never raised further).
+_HANDLER_ERRORS = (ValueError, TypeError, OverflowError, IndexError, KeyError)
+
 
 class Handlers:
     def __init__(self, ap, telemetry):
@@ -38,6 +41,11 @@ class Handlers:
             "MISSION_REQUEST_LIST": self.mission_request_list,
             "MISSION_CLEAR_ALL": self.mission_clear_all,
             "TIMESYNC": self.timesync,
+        }
+        # Wire-order field values of the setpoint stream (the link's fast path): no message objects.
+        self.values = {
+            mavlink.MAVLINK_MSG_ID_SET_ATTITUDE_TARGET: self.attitude_target_values,
+            mavlink.MAVLINK_MSG_ID_SET_POSITION_TARGET_LOCAL_NED: self.position_target_values,
         }
         self.commands = {
             mavlink.MAV_CMD_COMPONENT_ARM_DISARM: self.cmd_arm,
@@ -62,10 +70,13 @@ class Handlers:
             return
         try:
             fn(link, msg)
-        except (ValueError, TypeError, OverflowError, IndexError, KeyError) as exc:
-            # A malformed message must never take the vehicle down: count it and carry on.
-            self.ap.handler_errors += 1
-            self.ap.last_reject_reason = f"{msg.get_type()}: {exc}"
+        except _HANDLER_ERRORS as exc:
+            self._error(msg.get_type(), exc)
+
+    def _error(self, msg_type: str, exc: Exception) -> None:
+        # A malformed message must never take the vehicle down: count it and carry on.
+        self.ap.handler_errors += 1
+        self.ap.last_reject_reason = f"{msg_type}: {exc}"
 
     # ------------------------------------------------------------------------------ commands
     def command(self, link, msg) -> None:
@@ -159,22 +170,46 @@ class Handlers:
         self.ap.last_reject_reason = str(exc)
 
     def set_attitude_target(self, link, msg) -> None:
-        if not self._for_us(msg):
+        self._attitude_target(msg.target_system, msg.target_component, msg.type_mask, msg.q,
+                              (msg.body_roll_rate, msg.body_pitch_rate, msg.body_yaw_rate), msg.thrust)
+
+    def set_position_target_local_ned(self, link, msg) -> None:
+        self._position_target(msg.target_system, msg.target_component, msg.coordinate_frame, msg.type_mask,
+                              (msg.x, msg.y, msg.z), (msg.vx, msg.vy, msg.vz), (msg.afx, msg.afy, msg.afz), msg.yaw,
+                              msg.yaw_rate)
+
+    # The setpoint stream as field values in wire order (Link.receive_into's `values_handlers`): the same
+    # handlers on the same values as the message objects' (q a list, as pymavlink gives it), and the same
+    # error accounting as `handle`.
+    def attitude_target_values(self, link, v) -> None:
+        try:
+            self._attitude_target(v[9], v[10], v[11], [v[1], v[2], v[3], v[4]], (v[5], v[6], v[7]), v[8])
+        except _HANDLER_ERRORS as exc:
+            self._error("SET_ATTITUDE_TARGET", exc)
+
+    def position_target_values(self, link, v) -> None:
+        try:
+            self._position_target(v[13], v[14], v[15], v[12], (v[1], v[2], v[3]), (v[4], v[5], v[6]),
+                                  (v[7], v[8], v[9]), v[10], v[11])
+        except _HANDLER_ERRORS as exc:
+            self._error("SET_POSITION_TARGET_LOCAL_NED", exc)
+
+    def _attitude_target(self, target_system, target_component, type_mask, q, rates, thrust) -> None:
+        if target_system not in (0, self.sysid) or target_component not in (0, 1):  # _for_us
             return
         try:
-            sp = parse_attitude_target(msg.type_mask, msg.q,
-                                       (msg.body_roll_rate, msg.body_pitch_rate, msg.body_yaw_rate), msg.thrust)
+            sp = parse_attitude_target(type_mask, q, rates, thrust)
         except SetpointRejected as exc:
             self._reject(exc)
             return
         self.ap.commander.setpoint(sp, self.ap.t_s)
 
-    def set_position_target_local_ned(self, link, msg) -> None:
-        if not self._for_us(msg):
+    def _position_target(self, target_system, target_component, frame, type_mask, pos, vel, acc, yaw,
+                         yaw_rate) -> None:
+        if target_system not in (0, self.sysid) or target_component not in (0, 1):  # _for_us
             return
         try:
-            sp = parse_local_target(msg.coordinate_frame, msg.type_mask, (msg.x, msg.y, msg.z),
-                                    (msg.vx, msg.vy, msg.vz), (msg.afx, msg.afy, msg.afz), msg.yaw, msg.yaw_rate)
+            sp = parse_local_target(frame, type_mask, pos, vel, acc, yaw, yaw_rate)
         except SetpointRejected as exc:
             self._reject(exc)
             return

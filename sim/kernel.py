@@ -11,8 +11,8 @@ Why opt-in: numba costs ~100 MB of RSS per process and ~1-2 s of import + cache 
 `--inproc` mode, which turns it on when numba is importable unless FORMATION_SIM_NUMBA=0), not for one
 real-time `formation-sim` per vehicle (see docs/PERFORMANCE.md).
 
-State vector of a plant (`xp`) and of a rate controller (`xr`), parameters (`pp`, `pr`, `pa`) and the
-inner-loop inputs (`u`): index constants below. Written in a numba-compatible subset: floats, ints,
+State vector of a plant (`xp`) and of a rate controller (`xr`), parameters (`pp`, `pr`, `pa`): index
+constants below. Written in a numba-compatible subset: floats, ints,
 tuples, math, indexing; no Python objects.
 """
 
@@ -40,9 +40,6 @@ NPR = 15
 # ---- attitude parameters pa
 A_KX, A_KY, A_KZ, A_YAWW, A_RMX, A_RMY, A_RMZ = range(7)
 NPA = 7
-# ---- inner-loop inputs / outputs u
-U_QW, U_QX, U_QY, U_QZ, U_THRUST, U_YAWFF, U_DIRECT, U_LANDED, U_RSPX, U_RSPY, U_RSPZ = range(11)
-NU = 11
 
 I_FACTOR_SCALE = math.radians(400.0)
 
@@ -367,26 +364,21 @@ def att_update(pa, qw, qx, qy, qz, dw, dx, dy, dz, yaw_rate_ff):
 # ================================================================================================ inner loop
 
 
-def inner(xp, pp, xr, pr, pa, u, k, last, n_att, dt):
+def inner(xp, pp, xr, pr, pa, qw, qx, qy, qz, thrust, yaw_ff, direct, landed, r0, r1, r2, k, last, n_att, dt):
     """Physics steps k .. last - 1 with the motors on (no outer tick inside: the caller splits there).
 
-    u holds the outer loop's targets (q_sp, thrust_sp, yaw-rate feed-forward, direct-rates flag, landed) and
-    the current body-rate setpoint, which the attitude loop rewrites every n_att steps."""
-    direct = u[U_DIRECT] != 0.0
-    landed = u[U_LANDED] != 0.0
-    thrust = u[U_THRUST]
+    In: the outer loop's targets (q_sp, thrust_sp, yaw-rate feed-forward, `direct`: the body rates r0..r2 are
+    the outer loop's and the attitude loop is bypassed; `landed`) and the current body-rate setpoint r0..r2,
+    which the attitude loop rewrites every n_att steps. Out: (k, r0, r1, r2). Scalars in and out, not a
+    vector of inputs: one call per outer tick, and filling / reading back a float64 array from the
+    interpreter cost more than the call itself."""
     while k < last:
         if k % n_att == 0 and not direct:
-            r0, r1, r2 = att_update(pa, xp[QW], xp[QX], xp[QY], xp[QZ], u[U_QW], u[U_QX], u[U_QY], u[U_QZ],
-                                    u[U_YAWFF])
-            u[U_RSPX] = r0
-            u[U_RSPY] = r1
-            u[U_RSPZ] = r2
-        c1, c2, c3, c4 = rate_update(xr, pr, thrust, u[U_RSPX], u[U_RSPY], u[U_RSPZ], xp[WX], xp[WY], xp[WZ],
-                                     landed)
+            r0, r1, r2 = att_update(pa, xp[QW], xp[QX], xp[QY], xp[QZ], qw, qx, qy, qz, yaw_ff)
+        c1, c2, c3, c4 = rate_update(xr, pr, thrust, r0, r1, r2, xp[WX], xp[WY], xp[WZ], landed)
         plant_step(xp, pp, c1, c2, c3, c4, dt)
         k += 1
-    return k
+    return k, r0, r1, r2
 
 
 # ================================================================================================ backends
@@ -442,10 +434,8 @@ def warm_up() -> None:
     p = QuadPlant(Model(), Disturbance(), 0.0, 0.0, 0.0, 0.0)
     r = RateController(RateGains(), 0.001)
     a = AttitudeController()
-    u = new_vector(NU)
-    u[U_QW] = 1.0
-    u[U_THRUST] = 0.6
-    inner(p.x, p.params, r.x, r.params, a.params, u, 0, 10, 4, 0.001)
+    inner(p.x, p.params, r.x, r.params, a.params, 1.0, 0.0, 0.0, 0.0, 0.6, 0.0, False, False, 0.0, 0.0, 0.0, 0, 10, 4,
+          0.001)
     allocate_desaturated(0.95, 0.2, 0.0, 0.0)
 
 

@@ -37,12 +37,8 @@ def _fast_spec(cls):
 _FAST_RX = {mid: _fast_spec(mavlink.mavlink_map[mid]) for mid in _FAST_RX_IDS}
 
 
-def _decode_fast(mav, data: bytes):
-    """One datagram holding exactly one unsigned MAVLink 2 frame of a `_FAST_RX` type with a good CRC -> the
-    message pymavlink's parser would give, with the parser's counters updated as it would; None for anything
-    else (nothing touched), which then goes through pymavlink: pymavlink stays the judge of every doubtful
-    frame (bad CRC, signing, unknown flags, several or partial frames), this only skips its byte-wise
-    buffering (tens of us per message)."""
+def _fast_values(data: bytes):
+    """(msg_id, crc, field values in wire order) of a datagram `_decode_fast` takes, else None; touches nothing."""
     n = len(data)
     if n < _V2_OVERHEAD or data[0] != 253 or data[2] != 0 or n != data[1] + _V2_OVERHEAD:
         return None
@@ -50,21 +46,43 @@ def _decode_fast(mav, data: bytes):
     spec = _FAST_RX.get(msg_id)
     if spec is None:
         return None
-    cls, extra, pad, unpacker, fields = spec
     crc = data[-2] | (data[-1] << 8)
-    if _MCRF4XX(extra, _MCRF4XX(data[1:-2], 0xFFFF)) != crc:
+    if _MCRF4XX(spec[1], _MCRF4XX(data[1:-2], 0xFFFF)) != crc:
         return None
     # Zero-truncated payload padded back to full length (pymavlink pads, and cuts anything longer).
-    t = unpacker.unpack_from(data[10:-2] + pad)
+    return msg_id, crc, spec[3].unpack_from(data[10:-2] + spec[2])
+
+
+def _count_fast(mav, n: int) -> None:
+    """The parser counters pymavlink updates for one good frame of n bytes."""
+    mav.total_bytes_received += n
+    mav.total_packets_received += 1
+    mav.have_prefix_error = False
+    mav.expected_length = _V2_OVERHEAD
+
+
+def _decode_fast(mav, data: bytes):
+    """One datagram holding exactly one unsigned MAVLink 2 frame of a `_FAST_RX` type with a good CRC -> the
+    message pymavlink's parser would give, with the parser's counters updated as it would; None for anything
+    else (nothing touched), which then goes through pymavlink: pymavlink stays the judge of every doubtful
+    frame (bad CRC, signing, unknown flags, several or partial frames), this only skips its byte-wise
+    buffering (tens of us per message)."""
+    r = _fast_values(data)
+    if r is None:
+        return None
+    msg_id, crc, t = r
+    return _message(mav, data, msg_id, crc, t)
+
+
+def _message(mav, data: bytes, msg_id: int, crc: int, t: tuple):
+    """The pymavlink message of a frame `_fast_values` took (t: its values), counted as pymavlink counts it."""
+    cls, _, _, _, fields = _FAST_RX[msg_id]
     m = cls(*[t[i] if k == 1 else list(t[i:i + k]) for i, k in fields])
     m._msgbuf = bytearray(data)
     m._payload = m._msgbuf[6:-2]  # sic: pymavlink's offset (a MAVLink 1 header length)
     m._crc = crc
     m._header = mavlink.MAVLink_header(msg_id, 0, data[3], data[1], data[4], data[5], data[6])
-    mav.total_bytes_received += n
-    mav.total_packets_received += 1
-    mav.have_prefix_error = False
-    mav.expected_length = _V2_OVERHEAD
+    _count_fast(mav, len(data))
     return m
 
 # Default stream rates (Hz) on the offboard link; LOCAL_POSITION_NED and ATTITUDE_QUATERNION follow
@@ -175,6 +193,21 @@ class Link:
         self.sent += 1
 
     def receive(self) -> list:
+        return [m for _, m in self._receive(None)]
+
+    def receive_into(self, handle, values_handlers) -> None:
+        """`for m in self.receive(): handle(self, m)`, except that a message the receive fast path takes and
+        `values_handlers` has a handler for goes to `values_handlers[msg_id](self, values)` (its field values in
+        wire order) with no pymavlink message object built (~2 us of the setpoint stream's per-message cost).
+        Every message is received before the first is handled, as with `receive`."""
+        for fn, m in self._receive(values_handlers):
+            if fn is None:
+                handle(self, m)
+            else:
+                fn(self, m)
+
+    def _receive(self, values_handlers) -> list:
+        """(None, message) or (values handler, field values) per message pending, in order."""
         out = []
         mav = self.mav
         # The fast path only when pymavlink would accept what it accepts: no signing key (unsigned frames
@@ -182,9 +215,15 @@ class Link:
         fast = self.fast_receive and mav.signing.secret_key is None and mav.callback is None
         for data in self.transport.recv():
             if fast and len(mav.buf) == mav.buf_index:  # nothing of an earlier datagram pending in pymavlink
-                m = _decode_fast(mav, data)
-                if m is not None:
-                    out.append(m)
+                r = _fast_values(data)
+                if r is not None:
+                    msg_id, crc, t = r
+                    fn = values_handlers.get(msg_id) if values_handlers else None
+                    if fn is None:
+                        out.append((None, _message(mav, data, msg_id, crc, t)))
+                    else:
+                        _count_fast(mav, len(data))
+                        out.append((fn, t))
                     continue
             try:
                 msgs = mav.parse_buffer(data) or []
@@ -195,7 +234,7 @@ class Link:
                 if m.get_type() == "BAD_DATA":
                     self.bad += 1
                 else:
-                    out.append(m)
+                    out.append((None, m))
         self.received += len(out)
         return out
 

@@ -11,6 +11,7 @@ import math
 from pymavlink.dialects.v20 import common as mavlink
 
 from sim import kernel as K
+from sim.attitude_control import q_to_euler
 from sim.commander import HOLD, LAND, OFFBOARD, RTL, TAKEOFF, custom_mode
 from sim.link import payload_packer
 
@@ -48,9 +49,10 @@ class Telemetry:
         self.ap = ap
         # Radius of the parallel through the home latitude (geodetic's east scale; a constant of the run).
         self._east_radius_m = EARTH_RADIUS_M * math.cos(math.radians(ap.cfg.settings.home_lat_lon_alt[0]))
-        # Every stream as (message class, field values in the class's field order): one source of the values
-        # for both ways of sending. `builders` make pymavlink message objects (one-shot replies, a link that
-        # signs); `tick` packs the same values straight into payloads (Link.send_payload, the same bytes).
+        # Every stream as (message class, field values in the class's field order, from a state snapshot of
+        # the plant): one source of the values for both ways of sending. `builders` make pymavlink message
+        # objects (one-shot replies, a link that signs); `tick` packs the same values straight into payloads
+        # (Link.send_payload, the same bytes) from the snapshot its outer tick already took.
         self.streams = {
             mavlink.MAVLINK_MSG_ID_HEARTBEAT: (mavlink.MAVLink_heartbeat_message, self.heartbeat_fields),
             _LPN.id: (_LPN, self.local_position_ned_fields),
@@ -63,7 +65,7 @@ class Telemetry:
             mavlink.MAVLINK_MSG_ID_SYS_STATUS: (mavlink.MAVLink_sys_status_message, self.sys_status_fields),
             mavlink.MAVLINK_MSG_ID_HOME_POSITION: (mavlink.MAVLink_home_position_message, self.home_position_fields),
         }
-        self.builders = {mid: _builder(cls, fields) for mid, (cls, fields) in self.streams.items()}
+        self.builders = {mid: _builder(ap, cls, fields) for mid, (cls, fields) in self.streams.items()}
         self.builders[mavlink.MAVLINK_MSG_ID_AUTOPILOT_VERSION] = self.autopilot_version
         # Per stream: id, crc_extra, and the payload packer of its field values.
         self._packers = {mid: (mid, cls.crc_extra, payload_packer(cls), fields)
@@ -85,11 +87,11 @@ class Telemetry:
                 for mid in due:
                     link.send(self.builders[mid](link.mav))
                 continue
+            if s is None:
+                s = self.ap.plant.snapshot()
             for mid in due:
                 if mid == _LPN_ID or mid == _AQ_ID:
                     if boot_ms is None:
-                        if s is None:
-                            s = self.ap.plant.snapshot()
                         boot_ms = self.boot_ms()
                     if mid == _LPN_ID:
                         o = self.ap.origin_ned
@@ -102,7 +104,7 @@ class Telemetry:
                         link.send_payload(_AQ_ID, _AQ.crc_extra, payload)
                 else:
                     msg_id, crc_extra, pack, fields = self._packers[mid]
-                    link.send_payload(msg_id, crc_extra, pack(fields()))
+                    link.send_payload(msg_id, crc_extra, pack(fields(s)))
 
     def flush_statustext(self) -> None:
         msgs = self.ap.commander.messages
@@ -117,7 +119,9 @@ class Telemetry:
     def boot_ms(self) -> int:
         return int((self.ap.t_s - self.ap.t0_s) * 1000.0) & 0xFFFFFFFF
 
-    def heartbeat_fields(self):
+    # Field values from `s`, the plant's state snapshot (sim.kernel's indices; the same floats as the plant's
+    # attribute views, read once).
+    def heartbeat_fields(self, s):
         com = self.ap.commander
         base = mavlink.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED
         if com.armed:
@@ -133,19 +137,16 @@ class Telemetry:
         return (mavlink.MAV_TYPE_QUADROTOR, mavlink.MAV_AUTOPILOT_PX4, base, custom_mode(com.mode), status,
                 _MAVLINK_VERSION)
 
-    def local_position_ned_fields(self):
-        x, y, z = self.ap.local_position()
-        p = self.ap.plant
-        return (self.boot_ms(), x, y, z, p.vn, p.ve, p.vd)
+    def local_position_ned_fields(self, s):
+        o = self.ap.origin_ned
+        return (self.boot_ms(), s[K.PN] - o[0], s[K.PE] - o[1], s[K.PD] - o[2], s[K.VN], s[K.VE], s[K.VD])
 
-    def attitude_quaternion_fields(self):
-        p = self.ap.plant
-        return (self.boot_ms(), p.qw, p.qx, p.qy, p.qz, p.wx, p.wy, p.wz, _NO_OFFSET_Q)
+    def attitude_quaternion_fields(self, s):
+        return (self.boot_ms(), s[K.QW], s[K.QX], s[K.QY], s[K.QZ], s[K.WX], s[K.WY], s[K.WZ], _NO_OFFSET_Q)
 
-    def attitude_fields(self):
-        p = self.ap.plant
-        roll, pitch, yaw = self.ap.euler()
-        return (self.boot_ms(), roll, pitch, yaw, p.wx, p.wy, p.wz)
+    def attitude_fields(self, s):
+        roll, pitch, yaw = q_to_euler((s[K.QW], s[K.QX], s[K.QY], s[K.QZ]))
+        return (self.boot_ms(), roll, pitch, yaw, s[K.WX], s[K.WY], s[K.WZ])
 
     def geodetic(self, north_m: float, east_m: float, down_m: float):
         """World NED -> (lat_deg, lon_deg, alt_m AMSL); flat earth about the world origin."""
@@ -154,15 +155,17 @@ class Telemetry:
         lon = lon0 + math.degrees(east_m / self._east_radius_m)
         return lat, lon, alt0 - down_m
 
-    def global_position_int_fields(self):
-        p = self.ap.plant
-        lat, lon, alt = self.geodetic(p.pn, p.pe, p.pd)
+    def global_position_int_fields(self, s):
+        pd = s[K.PD]
+        lat, lon, alt = self.geodetic(s[K.PN], s[K.PE], pd)
         home_down = self.ap.commander.home[2] + self.ap.origin_ned[2]
-        hdg = int(round(math.degrees(self.ap.yaw()) * 100.0)) % 36000
+        qw, qx, qy, qz = s[K.QW], s[K.QX], s[K.QY], s[K.QZ]
+        yaw = math.atan2(2.0 * (qw * qz + qx * qy), 1.0 - 2.0 * (qy * qy + qz * qz))  # SimAutopilot.yaw's formula
+        hdg = int(round(math.degrees(yaw) * 100.0)) % 36000
         return (self.boot_ms(), int(round(lat * 1e7)), int(round(lon * 1e7)), int(round(alt * 1000.0)),
-                int(round((home_down - p.pd) * 1000.0)), _cm(p.vn), _cm(p.ve), _cm(p.vd), hdg)
+                int(round((home_down - pd) * 1000.0)), _cm(s[K.VN]), _cm(s[K.VE]), _cm(s[K.VD]), hdg)
 
-    def extended_sys_state_fields(self):
+    def extended_sys_state_fields(self, s):
         com = self.ap.commander
         if com.landed:
             state = mavlink.MAV_LANDED_STATE_ON_GROUND
@@ -174,10 +177,10 @@ class Telemetry:
             state = mavlink.MAV_LANDED_STATE_IN_AIR
         return (mavlink.MAV_VTOL_STATE_UNDEFINED, state)
 
-    def sys_status_fields(self):
+    def sys_status_fields(self, s):
         return _SYS_STATUS
 
-    def home_position_fields(self):
+    def home_position_fields(self, s):
         hx, hy, hz = self.ap.commander.home
         o = self.ap.origin_ned
         lat, lon, alt = self.geodetic(hx + o[0], hy + o[1], hz + o[2])
@@ -194,9 +197,9 @@ class Telemetry:
                                             0, 0, vid)
 
 
-def _builder(cls, fields):
+def _builder(ap, cls, fields):
     """mav -> the stream's pymavlink message (what mav.<name>_encode(*fields) returns)."""
-    return lambda mav: cls(*fields())
+    return lambda mav: cls(*fields(ap.plant.snapshot()))
 
 
 def _cm(v_m_s: float) -> int:

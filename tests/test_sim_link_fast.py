@@ -164,3 +164,60 @@ def test_signing_key_turns_the_fast_path_off():
     link.mav.signing.allow_unsigned_callback = lambda mav, msg_id: False
     link.transport.inbox = [_frame(rng, mavlink.MAVLink_set_attitude_target_message)]
     assert link.receive() == [] and link.bad == 1  # pymavlink refused the unsigned frame
+
+
+def test_setpoints_as_values_do_what_their_message_objects_do():
+    """SimAutopilot hands the setpoint stream to its handlers as wire-order values (Link.receive_into), not as
+    message objects: over a flight on good, refused, foreign, body-frame and mangled setpoints mixed with
+    commands, a vehicle doing that and one given message objects for everything send the same bytes, fly the
+    same and count the same refusals."""
+    from sim.config import Model, SimConfig
+    from sim.testing import Harness, level_q
+
+    rng = random.Random(85)
+    hover = Model().hover_thrust
+    tx = mavlink.MAVLink(None, 245, 191)
+    sat, spt = mavlink.MAVLink_set_attitude_target_message, mavlink.MAVLink_set_position_target_local_ned_message
+
+    def setpoints() -> list[bytes]:
+        out = []
+        for _ in range(rng.randrange(1, 3)):
+            r = rng.random()
+            if r < 0.45:
+                m = sat(0, rng.choice([0, 1, 1, 1, 7]), rng.choice([0, 1, 1, 5]), rng.choice([7, 7, 0, 0x47, 0x80]),
+                        list(level_q(rng.uniform(-0.5, 0.5))) if rng.random() < 0.9 else [1.0, 1.0, 0.0, 0.0],
+                        rng.uniform(-0.2, 0.2), rng.uniform(-0.2, 0.2), rng.choice([0.0, 0.0, 0.0, 30.0, math.nan]),
+                        rng.choice([hover, hover * 1.03, hover, 1.5, math.nan]))
+            elif r < 0.8:
+                m = spt(0, rng.choice([0, 1, 9]), 1, rng.choice([1, 1, 8, 3]), rng.choice([0x9F8, 0xC3F, 0x83F, 0x200]),
+                        rng.uniform(-1, 1), rng.uniform(-1, 1), -2.0 + rng.uniform(-0.5, 0.5), 0.0, 0.0, 0.0,
+                        rng.uniform(-1, 1), rng.uniform(-1, 1), rng.choice([0.0, 1e3]), rng.uniform(-1, 1), 0.0)
+            else:
+                m = mavlink.MAVLink_heartbeat_message(18, 8, 0, 0, 4, 3)
+            data = bytes(m.pack(tx))
+            tx.seq = (tx.seq + 1) & 0xFF
+            out.extend(_mangle(rng, [data]) if rng.random() < 0.1 else (data,))
+        return out
+
+    script = [setpoints() for _ in range(300)]
+    runs = []
+    for values in (True, False):
+        h = Harness(SimConfig(vehicle_id=1))
+        if not values:
+            h.ap.telemetry.handlers.values = {}
+        sent, link_end = [], h.ap.links[0].transport
+        link_end.send = lambda data, sent=sent, send=link_end.send: sent.append(bytes(data)) or send(data)
+        h.client.command(mavlink.MAV_CMD_COMPONENT_ARM_DISARM, 1)
+        h.client.command(mavlink.MAV_CMD_NAV_TAKEOFF, *([math.nan] * 7))
+        h.run(2.0)
+        h.client.attitude(level_q(), hover)
+        h.client.command(mavlink.MAV_CMD_DO_SET_MODE, 1, 6, 0)
+        for batch in script:
+            h.ap.links[0].transport.inbox.extend(batch)
+            h.run(0.02)
+        ap = h.ap
+        runs.append((sent, ap.truth, ap.rejected_setpoints, ap.last_reject_reason, ap.handler_errors,
+                     ap.commander.last_setpoint, ap.links[0].received, ap.links[0].bad, ap.mode_name))
+    assert runs[0][2] > 20 and len(runs[0][0]) > 400  # refusals and the telemetry stream really exercised
+    for i, (a, b) in enumerate(zip(runs[0], runs[1], strict=True)):
+        assert repr(a) == repr(b), i  # repr: NaN fields (an uncontrolled setpoint axis) compare equal too

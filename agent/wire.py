@@ -208,12 +208,14 @@ def _check_state(key_id: int, data: bytes) -> State | str:
     m = _unpack_reason(data)
     if type(m) is str:
         return m
+    # Exact type tests: msgpack gives exactly int, bool, float, str, ... (no subclasses), so `type(x) is int`
+    # is "an int and not a bool" (the isinstance pair of the command checks) at a third of the cost.
     vid = m.get("id")
-    if not isinstance(vid, int) or isinstance(vid, bool) or vid != key_id:
+    if type(vid) is not int or vid != key_id:
         return "id"
     seq, t, phase, run = m.get("seq"), m.get("t"), m.get("phase", ""), m.get("run")
-    if (not isinstance(seq, int) or isinstance(seq, bool) or not _num(t) or not isinstance(phase, str)
-            or (run is not None and (not isinstance(run, int) or isinstance(run, bool)))):
+    if (type(seq) is not int or not _num(t) or type(phase) is not str
+            or (run is not None and type(run) is not int)):
         return "field"
     t = float(t)
     if not math.isfinite(t):

@@ -37,6 +37,10 @@ _LPN = mavlink.MAVLink_local_position_ned_message
 _AQ = mavlink.MAVLink_attitude_quaternion_message
 _LPN_ID, _LPN_PACK = _LPN.id, _LPN.unpacker.pack
 _AQ_ID, _AQ_PACK = _AQ.id, _AQ.unpacker.pack
+_LPN_CRC, _AQ_CRC = _LPN.crc_extra, _AQ.crc_extra
+# State indices as module constants: the control-rate streams read fourteen of them per tick.
+_PN, _PE, _PD, _VN, _VE, _VD = K.PN, K.PE, K.PD, K.VN, K.VE, K.VD
+_QW, _QX, _QY, _QZ, _WX, _WY, _WZ = K.QW, K.QX, K.QY, K.QZ, K.WX, K.WY, K.WZ
 _MAVLINK_VERSION = 3  # HEARTBEAT.mavlink_version, pymavlink's default
 _NO_OFFSET_Q = (0.0, 0.0, 0.0, 0.0)  # ATTITUDE_QUATERNION.repr_offset_q: none
 _SYS_STATUS = (_SENSORS, _SENSORS, _SENSORS, 200, 16200, 500, 100, 0, 0, 0, 0, 0, 0, 0, 0, 0)
@@ -95,13 +99,13 @@ class Telemetry:
                         boot_ms = self.boot_ms()
                     if mid == _LPN_ID:
                         o = self.ap.origin_ned
-                        payload = _LPN_PACK(boot_ms, s[K.PN] - o[0], s[K.PE] - o[1], s[K.PD] - o[2], s[K.VN],
-                                            s[K.VE], s[K.VD])
-                        link.send_payload(_LPN_ID, _LPN.crc_extra, payload)
+                        payload = _LPN_PACK(boot_ms, s[_PN] - o[0], s[_PE] - o[1], s[_PD] - o[2], s[_VN], s[_VE],
+                                            s[_VD])
+                        link.send_payload(_LPN_ID, _LPN_CRC, payload)
                     else:
-                        payload = _AQ_PACK(boot_ms, s[K.QW], s[K.QX], s[K.QY], s[K.QZ], s[K.WX], s[K.WY], s[K.WZ],
-                                           0.0, 0.0, 0.0, 0.0)
-                        link.send_payload(_AQ_ID, _AQ.crc_extra, payload)
+                        payload = _AQ_PACK(boot_ms, s[_QW], s[_QX], s[_QY], s[_QZ], s[_WX], s[_WY], s[_WZ], 0.0, 0.0,
+                                           0.0, 0.0)
+                        link.send_payload(_AQ_ID, _AQ_CRC, payload)
                 else:
                     msg_id, crc_extra, pack, fields = self._packers[mid]
                     link.send_payload(msg_id, crc_extra, pack(fields(s)))

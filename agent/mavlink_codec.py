@@ -39,6 +39,9 @@ def _rx(cls, base: struct.Struct | None) -> tuple[int, tuple]:
 
 
 RX = dict((
+    # The autopilot's 1 Hz HEARTBEAT leads a datagram about once a second: left to pymavlink, it sent the whole
+    # datagram through the per-byte parser.
+    _rx(mav.MAVLink_heartbeat_message, mav.MAVLink_heartbeat_message.unpacker),
     _rx(LOCAL_POSITION_NED, _LPN_BASE),
     _rx(ATTITUDE_QUATERNION, _AQ_BASE),
     _rx(mav.MAVLink_global_position_int_message, mav.MAVLink_global_position_int_message.unpacker),
@@ -63,8 +66,9 @@ def frame(seq: int, sysid: int, compid: int, msg_id: int, crc_extra: int, payloa
 def split(data: bytes) -> tuple[list[tuple[int, int, tuple]], int]:
     """Decode the leading fast-path frames of one datagram.
 
-    Returns ([(msg_id, source system, field values or None), ...], offset): every frame before `offset` was a
-    complete, unsigned, CRC-valid frame of a message in RX; data[offset:] (possibly empty) is for pymavlink.
+    Returns ([(msg_id, source system, source component, field values or None), ...], offset): every frame
+    before `offset` was a complete, unsigned, CRC-valid frame of a message in RX; data[offset:] (possibly empty)
+    is for pymavlink.
     """
     out = []
     off, n = 0, len(data)
@@ -80,12 +84,12 @@ def split(data: bytes) -> tuple[list[tuple[int, int, tuple]], int]:
         if crc != data[end - 2] | (data[end - 1] << 8) or plen > full_len:
             break  # pymavlink reports it (BAD_DATA) and counts it
         if base is None:
-            out.append((msg_id, data[off + 5], None))
+            out.append((msg_id, data[off + 5], data[off + 6], None))
         else:
             payload = data[off + HEADER_LEN:end - 2]
             if plen < base.size:
                 payload = payload + bytes(base.size - plen)  # zeros stripped by the sender
-            out.append((msg_id, data[off + 5], base.unpack_from(payload)))
+            out.append((msg_id, data[off + 5], data[off + 6], base.unpack_from(payload)))
         off = end
     return out, off
 

@@ -169,8 +169,8 @@ class MavlinkLink:
         for chunk in self.transport.recv():
             if fast and self.mav.buf_len() == 0:  # no partial frame waiting in pymavlink's parser
                 frames, off = codec.split(chunk)
-                for msg_id, src, fields in frames:
-                    self._handle_fast(msg_id, src, fields, now)
+                for msg_id, src, comp, fields in frames:
+                    self._handle_fast(msg_id, src, comp, fields, now)
                 if off == len(chunk):
                     continue
                 chunk = chunk[off:]
@@ -201,9 +201,12 @@ class MavlinkLink:
             elif not lost and self.failsafe == "autopilot_lost":
                 self.failsafe = None
 
-    def _handle_fast(self, msg_id: int, src: int, f: tuple | None, now: float) -> None:
+    def _handle_fast(self, msg_id: int, src: int, comp: int, f: tuple | None, now: float) -> None:
         """A message from agent.mavlink_codec.split: the same effect as `_handle` on it."""
         self.rx_messages += 1
+        if msg_id == mav.MAVLINK_MSG_ID_HEARTBEAT:  # fields in wire order: custom_mode, type, autopilot, base_mode
+            self._on_heartbeat(f[2], f[1], src, comp, f[0], f[3], now)
+            return
         if f is None or (self.autopilot_seen and src != self.target_system):
             return
         if msg_id == mav.MAVLINK_MSG_ID_LOCAL_POSITION_NED:
@@ -216,6 +219,20 @@ class MavlinkLink:
             self._on_global_position(f[1], f[2], f[3], f[5], f[6], f[7], now)
 
     # The telemetry handlers both receive paths (`_handle`, `_handle_fast`) share.
+    def _on_heartbeat(self, autopilot: int, mav_type: int, src_sys: int, src_comp: int, custom_mode: int,
+                      base_mode: int, now: float) -> None:
+        if autopilot == mav.MAV_AUTOPILOT_INVALID or mav_type == mav.MAV_TYPE_GCS:
+            return  # a GCS or another companion, not our autopilot
+        if not self.autopilot_seen:
+            self.autopilot_seen = True
+            self.target_system, self.target_component = src_sys, src_comp
+            self.request_telemetry(now)
+        elif src_sys != self.target_system:
+            return
+        self.last_hb_t = now
+        self.main_mode, self.sub_mode = (custom_mode >> 16) & 0xFF, (custom_mode >> 24) & 0xFF
+        self.armed = bool(base_mode & mav.MAV_MODE_FLAG_SAFETY_ARMED)
+
     def _on_local_position(self, x: float, y: float, z: float, vx: float, vy: float, vz: float, now: float) -> None:
         if self.plane is None and _finite(x, y, z, vx, vy, vz):
             o = self.origin
@@ -240,19 +257,8 @@ class MavlinkLink:
             return
         self.rx_messages += 1
         if mid == mav.MAVLINK_MSG_ID_HEARTBEAT:
-            if m.autopilot == mav.MAV_AUTOPILOT_INVALID or m.type == mav.MAV_TYPE_GCS:
-                return  # a GCS or another companion, not our autopilot
-            src_sys, src_comp = m.get_srcSystem(), m.get_srcComponent()
-            if not self.autopilot_seen:
-                self.autopilot_seen = True
-                self.target_system, self.target_component = src_sys, src_comp
-                self.request_telemetry(now)
-            elif src_sys != self.target_system:
-                return
-            self.last_hb_t = now
-            cm = m.custom_mode
-            self.main_mode, self.sub_mode = (cm >> 16) & 0xFF, (cm >> 24) & 0xFF
-            self.armed = bool(m.base_mode & mav.MAV_MODE_FLAG_SAFETY_ARMED)
+            self._on_heartbeat(m.autopilot, m.type, m.get_srcSystem(), m.get_srcComponent(), m.custom_mode,
+                               m.base_mode, now)
             return
         if self.autopilot_seen and m.get_srcSystem() != self.target_system:
             return

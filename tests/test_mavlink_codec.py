@@ -106,7 +106,8 @@ def _telemetry(rng: random.Random, sender: mav.MAVLink) -> bytes:
 
 def _state(link: MavlinkLink) -> tuple:
     return (link.p_world, link.v_world, link.t_pos, link.q_world, link.t_att, link.armed, link.main_mode,
-            link.landed_state, link.rx_messages, link.rx_errors, link.autopilot_seen, link.target_system)
+            link.landed_state, link.rx_messages, link.rx_errors, link.autopilot_seen, link.target_system,
+            link.target_component, link.sub_mode, link.last_hb_t)
 
 
 @pytest.mark.parametrize("seed,source", [(0, "local"), (1, "local"), (2, "global"), (3, "global")])
@@ -144,6 +145,10 @@ def test_signed_or_unknown_frames_are_left_to_pymavlink():
     signed = bytearray(lpn)
     signed[2] = 1  # incompat flag: signed
     assert codec.split(bytes(signed)) == ([], 0)
+    ack = mav.MAVLink_command_ack_message(400, 0).pack(sender)  # not on the fast path: pymavlink's
+    frames, off = codec.split(lpn + ack + lpn)
+    assert off == len(lpn) and frames[0][0] == 32 and frames[0][3][1:4] == (1.0, 2.0, 3.0)
+    # The 1 Hz HEARTBEAT that leads a datagram is read here too, with its source component.
     hb = mav.MAVLink_heartbeat_message(2, 12, 129, 0, 4, 3).pack(sender)
-    frames, off = codec.split(lpn + hb + lpn)
-    assert off == len(lpn) and frames[0][0] == 32 and frames[0][2][1:4] == (1.0, 2.0, 3.0)
+    frames, off = codec.split(hb + lpn)
+    assert off == len(hb + lpn) and frames[0][:3] == (0, 3, 1) and frames[0][3][:4] == (0, 2, 12, 129)

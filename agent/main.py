@@ -5,15 +5,20 @@
 
 Bad input: one line on stderr, exit status 2 (no traceback). A resource that cannot be opened (MAVLink
 port in use, Zenoh endpoint) -> one line, exit 1. SIGINT / SIGTERM: the airborne vehicle is handed to
-PX4 Hold or lands (--on-exit, default comms.lost_action), the Zenoh session is closed, exit 0 within 2 s.
+PX4 Hold or lands (--on-exit, default comms.lost_action), the Zenoh session is closed, exit 0 within 2 s;
+a shutdown that hangs (a library stuck in its close) is ended after SHUTDOWN_WATCHDOG_S: every thread's stack on
+stderr, exit 1.
 """
 
 from __future__ import annotations
 
 import argparse
+import faulthandler
 import signal
 import sys
 import threading
+
+SHUTDOWN_WATCHDOG_S = 5.0  # hand-over + ack wait (<= 0.6 s) + undeclare + session close, with a margin
 
 
 class _Parser(argparse.ArgumentParser):
@@ -97,8 +102,14 @@ def main(argv: list[str] | None = None) -> int:
             try:
                 agent.run(stop.is_set)
             finally:
+                # From here the process must end, whatever a library does in its close: once in CI (under
+                # the full suite, the launcher SIGKILLed) an agent stayed in a futex wait for more than 10 s
+                # after SIGTERM. faulthandler's watchdog is a C thread: it needs no GIL to print every
+                # thread's stack to stderr (the run folder's agent log) and _exit(1).
+                faulthandler.dump_traceback_later(SHUTDOWN_WATCHDOG_S, exit=True)
                 agent.shutdown()
                 bus.close()
+        faulthandler.cancel_dump_traceback_later()
     finally:
         if link is not None:
             link.close()

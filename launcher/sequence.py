@@ -18,6 +18,8 @@ from typing import Protocol
 from agent.scenario import Scenario
 
 ACK_TIMEOUT_S = 1.0
+STALE_STATUS_S = 2.0  # a status older than this (run time): the vehicle is not heard from (4 periods of 0.5 s)
+STALE_WAIT_MAX_S = 30.0  # how long acks are awaited while no silent vehicle is heard from (wall s at speed 1)
 START_LEAD_S = 1.0  # the start time is this far ahead of now, so every agent has it before it applies
 
 
@@ -108,7 +110,8 @@ class Sequencer:
         return " (" + ", ".join(parts) + ")"
 
     def command(self, cmd: str, targets: Iterable[int] | None = None, **fields):
-        """Send and wait for every target's ack, resending each ACK_TIMEOUT_S; gives up after 5 tries."""
+        """Send and wait for every target's ack, resending each ACK_TIMEOUT_S; gives up after 5 tries (tries while
+        no silent vehicle is heard from do not count, for up to STALE_WAIT_MAX_S)."""
         targets = list(self.ids if targets is None else targets)
         c = self.fleet.send(cmd, **fields)
         self.timeline.events.append(f"{self.fleet.now():.2f} {cmd}")
@@ -116,7 +119,9 @@ class Sequencer:
         # clock faster than real time each try still waits at least ACK_TIMEOUT_S of wall time.
         speed = getattr(getattr(self.fleet, "clock", None), "speed", 1.0)
         try_s = ACK_TIMEOUT_S * max(1.0, speed)
-        for _ in range(5):
+        give_up_t = self.fleet.now() + STALE_WAIT_MAX_S * max(1.0, speed)
+        tries = 0
+        while tries < 5:
             try:
                 self.wait_until(f"acks of {cmd}", lambda s: all(s.get(i, {}).get("ack") == c.cid for i in targets),
                                 try_s, interruptible=False)
@@ -131,11 +136,27 @@ class Sequencer:
                 raise
             except RunAborted:
                 self._check()
+                # A try counts only if somebody who has not acked is still heard from. When every silent
+                # vehicle's statuses have stopped (a saturated machine, a partitioned network: 48 vehicles on 2
+                # cores went 5-15 s without a status getting through), nobody can tell whether the command
+                # arrived: keep resending, up to STALE_WAIT_MAX_S.
+                statuses, _ = self.fleet.snapshot()
+                silent = [i for i in targets if statuses.get(i, {}).get("ack") != c.cid]
+                if not (silent and self._all_stale(statuses, silent) and self.fleet.now() < give_up_t):
+                    tries += 1
                 self.fleet.resend(c)
         statuses, _ = self.fleet.snapshot()
         silent = [i for i in targets if statuses.get(i, {}).get("ack") != c.cid]
         raise RunAborted(f"no ack of {cmd} from vehicle(s) {', '.join(map(str, silent))}"
                          + self._last_heard(statuses, silent))
+
+    def _all_stale(self, statuses: dict[int, dict], ids: list[int]) -> bool:
+        now = self.fleet.now()
+        for i in ids:
+            t = statuses.get(i, {}).get("t")
+            if isinstance(t, (int, float)) and now - t <= STALE_STATUS_S:
+                return False
+        return True
 
     def _last_heard(self, statuses: dict[int, dict], ids: list[int]) -> str:
         """How old the silent vehicles' newest statuses are: tells a command that never reached them (a fresh

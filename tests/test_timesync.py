@@ -187,6 +187,33 @@ def test_no_ack_names_the_silent_and_how_long_ago_they_were_heard(tmp_path):
     assert "1 of 2 heard from in the last 2 s" in msg, msg
 
 
+class _ChokedFleet(_FakeFleet):
+    """Every status stops getting through at t = 10 (a saturated machine) and flows again, with the ack, at `back`."""
+
+    def __init__(self, back: float):
+        super().__init__("ok")
+        self.back = back
+
+    def snapshot(self):
+        if self.t >= self.back:
+            return ({i: {"ack": "cid", "t": self.t} for i in (1, 2, 3)}, {})
+        return ({i: {"ack": "old", "t": min(self.t, 10.0)} for i in (1, 2, 3)}, {})
+
+
+def test_tries_while_nobody_silent_is_heard_from_do_not_count(tmp_path):
+    path = tmp_path / "s.toml"
+    path.write_text(SCEN.format(fleet="f", bound=20.0, port2=1, port3=2))
+    seq = Sequencer(load_scenario(path), _ChokedFleet(back=22.0))
+    seq.fleet.t = 10.0
+    assert seq.command("takeoff").cid == "cid"  # 12 s without a status: more than 5 tries, and still acked
+    assert seq.fleet.t >= 22.0
+    seq = Sequencer(load_scenario(path), _ChokedFleet(back=1e9))
+    seq.fleet.t = 10.0
+    with pytest.raises(RunAborted, match=r"no ack of takeoff from vehicle\(s\) 1, 2, 3 \(their newest status"):
+        seq.command("takeoff")
+    assert 40.0 <= seq.fleet.t <= 47.0  # STALE_WAIT_MAX_S (30 s), then the 5 counted tries
+
+
 # ------------------------------------------------------------------------------------------- processes
 
 

@@ -383,12 +383,6 @@ class MemoryHub:
         if key.endswith("/state"):
             self.put_state(src, data)
 
-    def _put_own_state(self, key: str, src: int, data: bytes) -> None:
-        """`_put` of a bus's own state key (MemoryBus.publish_state: known to be a state, no suffix test)."""
-        for tap in self.taps:
-            tap(key, data)
-        self.put_state(src, data)
-
     def put_state(self, src: int, data: bytes) -> None:
         """A state from `src` to the buses that subscribe to it (its children), as Zenoh would deliver it."""
         children = self._children.get(src)
@@ -425,7 +419,7 @@ class MemoryBus:
 
     def publish_state(self, data: bytes) -> None:
         if not self.closed:
-            self.hub._put_own_state(self._state_key, self.vid, data)
+            self.hub._put(self._state_key, self.vid, data)
 
     def publish_status(self, data: bytes, urgent: bool = False) -> None:
         if not self.closed:

@@ -331,6 +331,12 @@ def encode_status(status: dict[str, Any]) -> bytes:
     return msgpack.packb(m)
 
 
+def status_t(m: dict[str, Any]) -> float | None:
+    """A status map's run time `t`, or None when it has none (a number, not a bool)."""
+    t = m.get("t")
+    return float(t) if _num(t) else None
+
+
 def decode_status(data: bytes) -> dict[str, Any] | None:
     """The status map, or None when it is not a v1 status (tools only; never raises)."""
     try:

@@ -6,6 +6,7 @@ store the newest decoded message per vehicle (never block in a Zenoh callback).
 
 from __future__ import annotations
 
+import math
 import threading
 import uuid
 
@@ -13,11 +14,6 @@ import msgpack
 
 from agent import wire
 from agent.bus import cmd_key, vid_from_key, zenoh_config
-
-
-def _t(status: dict) -> float:
-    t = status.get("t")
-    return float(t) if isinstance(t, (int, float)) else float("-inf")
 
 
 class Operator:
@@ -47,9 +43,9 @@ class Operator:
         m = wire.decode_status(sample.payload.to_bytes())
         if m is not None and m["id"] == vid_from_key(str(sample.key_expr)):
             with self._lock:
-                # Keep the newest: an urgent status (BLOCK, higher priority) can overtake an older DATA one.
+                # Keep the newest: an urgent status (express, higher priority) can overtake an older DATA one.
                 prev = self.statuses.get(m["id"])
-                if prev is None or not _t(m) < _t(prev):
+                if prev is None or not (wire.status_t(m) or -math.inf) < (wire.status_t(prev) or -math.inf):
                     self.statuses[m["id"]] = m
 
     def _on_state(self, sample) -> None:

@@ -15,6 +15,7 @@ from collections.abc import Callable, Iterable
 from dataclasses import dataclass, field
 from typing import Protocol
 
+from agent import wire
 from agent.scenario import Scenario
 
 ACK_TIMEOUT_S = 1.0
@@ -140,38 +141,34 @@ class Sequencer:
                 # vehicle's statuses have stopped (a saturated machine, a partitioned network: 48 vehicles on 2
                 # cores went 5-15 s without a status getting through), nobody can tell whether the command
                 # arrived: keep resending, up to STALE_WAIT_MAX_S.
-                statuses, _ = self.fleet.snapshot()
-                silent = [i for i in targets if statuses.get(i, {}).get("ack") != c.cid]
-                if not (silent and self._all_stale(statuses, silent) and self.fleet.now() < give_up_t):
+                silent, ages = self._silent(c.cid, targets)
+                all_stale = all(a is None or a > STALE_STATUS_S for a in ages)
+                if not (silent and all_stale and self.fleet.now() < give_up_t):
                     tries += 1
                 self.fleet.resend(c)
-        statuses, _ = self.fleet.snapshot()
-        silent = [i for i in targets if statuses.get(i, {}).get("ack") != c.cid]
+        silent, ages = self._silent(c.cid, targets)
         raise RunAborted(f"no ack of {cmd} from vehicle(s) {', '.join(map(str, silent))}"
-                         + self._last_heard(statuses, silent))
+                         + self._last_heard(ages))
 
-    def _all_stale(self, statuses: dict[int, dict], ids: list[int]) -> bool:
+    def _silent(self, cid: str, targets: list[int]) -> tuple[list[int], list[float | None]]:
+        """The targets without an ack of cid, and how old each one's newest status is (None: no status)."""
+        statuses, _ = self.fleet.snapshot()
         now = self.fleet.now()
-        for i in ids:
-            t = statuses.get(i, {}).get("t")
-            if isinstance(t, (int, float)) and now - t <= STALE_STATUS_S:
-                return False
-        return True
+        silent = [i for i in targets if statuses.get(i, {}).get("ack") != cid]
+        ts = [wire.status_t(statuses[i]) if i in statuses else None for i in silent]
+        return silent, [None if t is None else now - t for t in ts]
 
-    def _last_heard(self, statuses: dict[int, dict], ids: list[int]) -> str:
+    @staticmethod
+    def _last_heard(ages: list[float | None]) -> str:
         """How old the silent vehicles' newest statuses are: tells a command that never reached them (a fresh
         status without the ack) from statuses that stopped coming (an old one)."""
-        now = self.fleet.now()
-        ages = []
-        for i in ids:
-            t = statuses.get(i, {}).get("t")
-            ages.append(now - t if isinstance(t, (int, float)) else None)
         known = sorted(a for a in ages if a is not None)
         if not known:
             return " (no status from any of them)"
-        fresh = sum(1 for a in known if a <= 2.0)
-        return (f" (their newest status {known[0]:.1f}-{known[-1]:.1f} s old: {fresh} of {len(ids)} heard from"
-                f" in the last 2 s{'; ' + str(len(ids) - len(known)) + ' never' if len(known) < len(ids) else ''})")
+        fresh = sum(1 for a in known if a <= STALE_STATUS_S)
+        return (f" (their newest status {known[0]:.1f}-{known[-1]:.1f} s old: {fresh} of {len(ages)} heard from"
+                f" in the last {STALE_STATUS_S:g} s"
+                f"{'; ' + str(len(ages) - len(known)) + ' never' if len(known) < len(ages) else ''})")
 
     @staticmethod
     def all_in(ids, phase: str | tuple[str, ...]):

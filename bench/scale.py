@@ -35,7 +35,16 @@ from pathlib import Path
 
 from agent.formation import FormationPlan
 from bench.scenario_gen import write
-from launcher.launch import AGENT_PORT_BASE, LaunchOptions, MultiProcessFleet, prepare, router_endpoint
+from launcher.launch import (
+    AGENT_PORT_BASE,
+    LaunchOptions,
+    MultiProcessFleet,
+    prepare,
+    router_endpoint,
+    sim_argv,
+    sim_groups,
+    sim_process_name,
+)
 from launcher.metrics import edge_errors_now
 from launcher.sequence import RunAborted, Sequencer
 from launcher.supervise import Supervisor
@@ -82,6 +91,10 @@ class BenchFleet(MultiProcessFleet):
 
     sim_numba = False  # the sims' inner-loop kernel compiled (sim.kernel, FORMATION_SIM_NUMBA)
 
+    def __init__(self, *args, **kw):
+        super().__init__(*args, **kw)
+        self.sim_vehicles: dict[int, int] = {}  # sim process pid -> how many vehicles it simulates
+
     def start_processes(self) -> None:
         from launcher.operator import Operator
 
@@ -101,12 +114,14 @@ class BenchFleet(MultiProcessFleet):
         # vehicles are spawned from this main thread and inherit its priority) must not starve behind the fleet.
         renice_threads(os.getpid(), ROUTER_NICE, exclude=before)
         off = self.opts.port_offset
+        ports = {v.id: (AGENT_PORT_BASE + v.id - 1 + off, AGENT_PORT_BASE + SIM_PORT_SHIFT + v.id - 1 + off)
+                 for v in self.sc.vehicles}
+        for ids in sim_groups(self.sc.vehicles, self.opts.sims_per_process):
+            child = self.sup.spawn(sim_process_name(ids), sim_argv(py, scen, ids, ports) + clock_args, env)
+            self.children_by_role["sim"].append(child)
+            self.sim_vehicles[child.pid] = len(ids)
         for v in self.sc.vehicles:
             n = v.id - 1
-            self.children_by_role["sim"].append(self.sup.spawn(
-                f"sim-{v.id}", [py, "-m", "sim.main", "--scenario", scen, "--id", str(v.id),
-                                "--bind", f"127.0.0.1:{AGENT_PORT_BASE + SIM_PORT_SHIFT + n + off}",
-                                "--remote", f"127.0.0.1:{AGENT_PORT_BASE + n + off}"] + clock_args, env))
             argv = [py, "-m", "agent.main", "--scenario", scen, "--id", str(v.id), "--mavlink",
                     f"udpin:127.0.0.1:{AGENT_PORT_BASE + n + off}"] + clock_args
             self.children_by_role["agent"].append(self.sup.spawn(f"agent-{v.id}", argv, env))
@@ -156,7 +171,7 @@ def topology_for(n: int, topology: str = "auto") -> str:
 
 def run(n: int, rate_hz: float, duration_s: float, port_offset: int = 5000, log=None,
         error_s: float = ERROR_S, topology: str = "auto", keep_logs: str | None = None,
-        sim_numba: bool = False) -> dict:
+        sim_numba: bool = False, sims_per_process: int = 1) -> dict:
     log = log or (lambda msg: None)
     topology = topology_for(n, topology)
     if sim_numba:
@@ -177,7 +192,7 @@ def run(n: int, rate_hz: float, duration_s: float, port_offset: int = 5000, log=
             f.write("\n[comms]\nmax_clock_offset_ms = 1000.0\n")
         # The launcher's --router: the run's scenario then makes every session a client of that router.
         opts = LaunchOptions(scenario=str(src), out=str(d / "run"), port_offset=port_offset, quiet=True,
-                             router=topology == "router")
+                             router=topology == "router", sims_per_process=sims_per_process)
         sc, out = prepare(opts)
         plan = FormationPlan(sc)
         sup = Supervisor(out / "logs")
@@ -260,7 +275,9 @@ def run(n: int, rate_hz: float, duration_s: float, port_offset: int = 5000, log=
             "state_age_ms": age_s,
             "e2e_latency_ms": {"p50": e2e_s["p50"], "p99": e2e_s["p99"]},
             "cpu_percent": {"agent_mean": round(statistics.mean(cpu[p] for p in agents.values()), 2),
-                            "sim_mean": round(statistics.mean(cpu[p] for p in sims.values()), 2),
+                            # per simulated vehicle: a process of K vehicles counts K times its CPU / K
+                            "sim_mean": round(sum(cpu[p] for p in sims.values())
+                                              / sum(fleet.sim_vehicles[p] for p in sims.values()), 2),
                             "total": round(sum(cpu.values()), 1)},
             "rss_mb": {"agent_max": round(rss_a, 1), "sim_max": round(rss_s, 1)},
             "zenoh_baseline_us": {"one_way_p50": round(_pct(zlat, 0.5), 1) if zlat else None,
@@ -268,6 +285,7 @@ def run(n: int, rate_hz: float, duration_s: float, port_offset: int = 5000, log=
             "formation_error_final_m": None if err is None else round(err, 4),
             "topology": topology,
             "sim_kernel": "numba" if sim_numba else "python",
+            "sims_per_process": sims_per_process,
             "router_cpu_percent": round(sum(cpu[p] for p in others), 2) if others else None,  # in the total
         }
         log("cpu % per agent: " + ", ".join(f"{name.split('-')[1]}: {cpu[pid]:.2f}" for name, pid in agents.items()))
@@ -328,12 +346,18 @@ def main(argv=None) -> int:
                     help=f"Zenoh topology: peer mesh, one router, or auto (mesh up to {ROUTER_ABOVE} vehicles)")
     ap.add_argument("--keep-logs", metavar="DIR", help="on a failed run, copy the processes' logs to DIR")
     ap.add_argument("--sim-numba", action="store_true", help="the sims' inner loop numba-compiled (the 'fast' extra)")
+    ap.add_argument("--sims-per-process", type=int, default=1, metavar="K",
+                    help="K simulated vehicles per formation-sim process (default 1: a sim per vehicle)")
     ap.add_argument("--json", action="store_true")
     a = ap.parse_args(argv)
+    if a.sims_per_process < 1:
+        print(f"bench.scale: --sims-per-process must be >= 1, got {a.sims_per_process}", file=sys.stderr)
+        return 2
     try:
         res = run(a.vehicles, a.rate, a.duration, a.port_offset,
                   log=None if a.json else (lambda m: print(f"[bench.scale] {m}", file=sys.stderr, flush=True)),
-                  error_s=a.error_s, topology=a.topology, keep_logs=a.keep_logs, sim_numba=a.sim_numba)
+                  error_s=a.error_s, topology=a.topology, keep_logs=a.keep_logs, sim_numba=a.sim_numba,
+                  sims_per_process=a.sims_per_process)
     except (RunAborted, RuntimeError) as e:
         print(f"bench.scale: {a.vehicles} vehicles at {a.rate:g} Hz did not fly: {e}", file=sys.stderr)
         return 1

@@ -41,9 +41,14 @@ def cmd_launch(args) -> int:
         return _fail(f"--workers must be >= 1, got {args.workers}")
     if args.workers != 1 and not args.inproc:
         return _fail("--workers splits the lockstep run (--inproc) over processes; add --inproc")
+    if args.sims_per_process < 1:
+        return _fail(f"--sims-per-process must be >= 1, got {args.sims_per_process}")
+    if args.sims_per_process != 1 and args.inproc:
+        return _fail("--sims-per-process groups the simulator processes of a multi-process run; --inproc has none")
     kw = dict(scenario=args.scenario, out=args.out, speed=args.speed, inproc=args.inproc, overrides=tuple(args.set),
               force=args.force, overwrite=args.overwrite, port_offset=args.port_offset, quiet=args.quiet,
-              secure=args.secure, router=args.router, workers=args.workers)
+              secure=args.secure, router=args.router, workers=args.workers,
+              sims_per_process=args.sims_per_process)
     return run_launch(LaunchOptions(**kw))
 
 
@@ -125,6 +130,9 @@ def build_parser() -> argparse.ArgumentParser:
                     "keys of `formation keys` (docs/SECURITY.md)")
     la.add_argument("--router", action="store_true", help="run one local Zenoh router and make every process its "
                     "client (N links instead of a peer mesh: use it beyond ~16 vehicles, docs/PERFORMANCE.md)")
+    la.add_argument("--sims-per-process", type=int, default=1, metavar="K", help="simulate K vehicles in each "
+                    "formation-sim process (default 1, as PX4 SITL runs one instance per vehicle; more share "
+                    "wake-ups and save CPU, docs/PERFORMANCE.md)")
     la.set_defaults(func=cmd_launch)
     cm = sub.add_parser("cmd", help="broadcast an operator command to a fleet and report who acknowledged")
     cm.add_argument("command", choices=("takeoff", "start", "land", "hold", "goto"))

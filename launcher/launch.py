@@ -50,6 +50,7 @@ class LaunchOptions:
     secure: str | None = None  # fleet keys folder: mTLS + access control through a fleet router
     router: bool = False  # every session a client of one local `formation router` instead of a peer mesh
     workers: int = 1  # --inproc: the lockstep run split over this many processes (launcher/inproc_workers.py)
+    sims_per_process: int = 1  # simulated vehicles per formation-sim process (sim/main.py: shared wake-ups)
     extra_agent_args: tuple[str, ...] = field(default_factory=tuple)
 
 
@@ -116,6 +117,29 @@ def _check_sim_sections(raw: dict, source: str, sc: Scenario) -> None:
 # ------------------------------------------------------------------------------------------ multi-process
 
 
+def sim_groups(vehicles, per_process: int) -> list[list[int]]:
+    """The simulated (non-virtual) vehicles' ids, in id order, in groups of per_process: one formation-sim
+    process each (one, the PX4 SITL shape, by default)."""
+    ids = [v.id for v in vehicles if v.role != "virtual"]
+    return [ids[i:i + per_process] for i in range(0, len(ids), per_process)]
+
+
+def sim_argv(py: str, scen: str, ids: list[int], ports: dict[int, tuple[int, int]]) -> list[str]:
+    """formation-sim for the vehicles `ids`; ports[vid] = (its agent's port, its own port) on 127.0.0.1."""
+    argv = [py, "-m", "sim.main", "--scenario", scen]
+    for vid in ids:
+        argv += ["--id", str(vid)]
+    for vid in ids:
+        argv += ["--bind", f"127.0.0.1:{ports[vid][1]}"]
+    for vid in ids:
+        argv += ["--remote", f"127.0.0.1:{ports[vid][0]}"]
+    return argv
+
+
+def sim_process_name(ids: list[int]) -> str:
+    return f"sim-{ids[0]}" if len(ids) == 1 else f"sims-{ids[0]}-{ids[-1]}"
+
+
 class MultiProcessFleet:
     """FleetIO over real processes: children on the run clock, an Operator session for status and commands."""
 
@@ -173,13 +197,12 @@ class MultiProcessFleet:
                          str(self.out / "log.mcap"), "--scenario", scen] + clock_args
             + self._zenoh_args("recorder"), env))
         max_vid = max(self.sc.ids)
+        ports = {v.id: mavlink_ports(v.id, max_vid, self.opts.port_offset) for v in self.sc.vehicles}
+        for ids in sim_groups(self.sc.vehicles, self.opts.sims_per_process):
+            self.children_by_role["sim"].append(self.sup.spawn(
+                sim_process_name(ids), sim_argv(py, scen, ids, ports) + clock_args, env))
         for v in self.sc.vehicles:
-            agent_port, sim_port = mavlink_ports(v.id, max_vid, self.opts.port_offset)
-            if v.role != "virtual":
-                self.children_by_role["sim"].append(self.sup.spawn(
-                    f"sim-{v.id}", [py, "-m", "sim.main", "--scenario", scen, "--id", str(v.id),
-                                    "--bind", f"127.0.0.1:{sim_port}", "--remote", f"127.0.0.1:{agent_port}"]
-                    + clock_args, env))
+            agent_port = ports[v.id][0]
             mav = v.mavlink or f"udpin:127.0.0.1:{agent_port}"
             argv = [py, "-m", "agent.main", "--scenario", scen, "--id", str(v.id)] + clock_args
             argv += self._zenoh_args("agent", v.id)

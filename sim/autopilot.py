@@ -58,7 +58,7 @@ class Truth:
 
 
 class SimAutopilot:
-    def __init__(self, config: SimConfig, transport, clock, *, gcs_transport=None):
+    def __init__(self, config: SimConfig, transport, clock, *, gcs_transport=None, t0_s: float | None = None):
         self.cfg = config
         self.clock = clock
         s = config.settings
@@ -66,7 +66,9 @@ class SimAutopilot:
         self.n_att = max(1, round(s.physics_rate_hz / s.attitude_rate_hz))
         self.n_pos = max(1, round(s.physics_rate_hz / s.position_rate_hz))
         self.dt_pos = self.n_pos * self.dt
-        self.t0_s = clock.now()
+        # Physics step 0 (run clock s): a process simulating several vehicles gives them one, so their outer
+        # ticks share boundaries and one wake-up serves them all.
+        self.t0_s = clock.now() if t0_s is None else t0_s
         self.step_index = 0
         start_ned = enu_to_ned(config.start_enu_m)
         self.origin_ned = enu_to_ned(config.origin_enu_m)

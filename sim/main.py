@@ -1,10 +1,15 @@
-"""formation-sim: one simulated vehicle behind PX4-SITL-style MAVLink UDP ports.
+"""formation-sim: simulated vehicles behind PX4-SITL-style MAVLink UDP ports, one per vehicle.
 
     formation-sim --scenario S --id I [--speed X] [--epoch E] [--bind H:P] [--remote H:P] [--gcs]
+    formation-sim --scenario S --id I --id J ... [--bind H:P --bind H:P ...] [--remote H:P ...]
 
-SimAutopilot + UdpTransport + a loop on absolute deadlines of the run clock: it sleeps until the next
-outer-loop tick, reads what arrived meanwhile and catches the physics up to the clock (`run`). Bad
-input: one line on stderr, exit 2. SIGINT / SIGTERM: exit 0 at once.
+SimAutopilot + UdpTransport per vehicle + a loop on absolute deadlines of the run clock: it sleeps until the
+next outer-loop tick, reads what arrived meanwhile and catches the physics up to the clock (`run`). With several
+`--id`s one process simulates them all, each with its own ports and MAVLink system id, as one Gazebo serves many
+PX4 SITL instances; they share the wake-ups (one per outer tick for all, not one per vehicle), which is what a
+vehicle's simulation costs most on a loaded machine (docs/PERFORMANCE.md). `--bind` / `--remote`, when given,
+are given once per `--id`, in the same order. Bad input: one line on stderr, exit 2. SIGINT / SIGTERM: exit 0 at
+once.
 """
 
 from __future__ import annotations
@@ -41,11 +46,14 @@ class _Stop(Exception):
 def _parser() -> argparse.ArgumentParser:
     p = _Parser(prog="formation-sim", description="Simulated PX4 multirotor speaking MAVLink over UDP.")
     p.add_argument("--scenario", required=True, help="scenario TOML file")
-    p.add_argument("--id", required=True, type=int, help="vehicle id (MAVLink system id)")
+    p.add_argument("--id", required=True, type=int, action="append", help="vehicle id (MAVLink system id); "
+                   "repeat it to simulate several vehicles in this process")
     p.add_argument("--speed", type=float, default=None, help="clock speed factor (env FORMATION_SPEED)")
     p.add_argument("--epoch", type=float, default=None, help="clock epoch, unix s (env FORMATION_EPOCH)")
-    p.add_argument("--bind", default=None, help="HOST:PORT to bind (default 127.0.0.1:14580+id-1)")
-    p.add_argument("--remote", default=None, help="HOST:PORT to send to (default 127.0.0.1:14540+id-1)")
+    p.add_argument("--bind", action="append", default=None,
+                   help="HOST:PORT to bind (default 127.0.0.1:14580+id-1); once per --id")
+    p.add_argument("--remote", action="append", default=None,
+                   help="HOST:PORT to send to (default 127.0.0.1:14540+id-1); once per --id")
     p.add_argument("--gcs", action="store_true", help="also serve a GCS link 18570+id-1 -> 14550")
     return p
 
@@ -55,36 +63,62 @@ def _fail(message: str) -> int:
     return 2
 
 
+def _ports(given: list[str] | None, ids: list[int], base: int, flag: str) -> list[tuple[str, int]]:
+    if given is None:
+        return [("127.0.0.1", base + vid - 1) for vid in ids]
+    if len(given) != len(ids):
+        raise _UsageError(f"{flag} given {len(given)} time(s) for {len(ids)} --id(s): give it once per --id")
+    return [parse_host_port(hp) for hp in given]
+
+
 def main(argv: list[str] | None = None) -> int:
     try:
         args = _parser().parse_args(argv)
-        if not 1 <= args.id <= 250:
-            raise _UsageError(f"--id must be 1..250, got {args.id}")
-        cfg = load_sim_config(args.scenario, args.id)
+        ids = args.id
+        for vid in ids:
+            if not 1 <= vid <= 250:
+                raise _UsageError(f"--id must be 1..250, got {vid}")
+        if len(set(ids)) != len(ids):
+            raise _UsageError(f"--id {max(ids, key=ids.count)} given twice")
+        binds = _ports(args.bind, ids, OFFBOARD_BIND_BASE, "--bind")
+        remotes = _ports(args.remote, ids, OFFBOARD_REMOTE_BASE, "--remote")
+        cfgs = [load_sim_config(args.scenario, vid) for vid in ids]
         clock = clock_from_env(args.speed, args.epoch)
-        n = args.id - 1
-        bind = parse_host_port(args.bind) if args.bind else ("127.0.0.1", OFFBOARD_BIND_BASE + n)
-        remote = parse_host_port(args.remote) if args.remote else ("127.0.0.1", OFFBOARD_REMOTE_BASE + n)
     except (_UsageError, SimConfigError) as exc:
         return _fail(str(exc))
     except ValueError as exc:  # bad --speed / --epoch / HOST:PORT / environment
         return _fail(str(exc))
+    sockets = []
+    pairs = []
     try:
-        transport = UdpTransport(bind, remote)
-        gcs = UdpTransport(("127.0.0.1", GCS_BIND_BASE + n), ("127.0.0.1", GCS_REMOTE_PORT)) if args.gcs else None
-    except OSError as exc:
-        return _fail(f"cannot bind UDP {bind[0]}:{bind[1]}: {exc.strerror or exc}")
-    sockets = [transport] + ([gcs] if gcs else [])
+        for vid, bind, remote in zip(ids, binds, remotes, strict=True):
+            try:
+                transport = UdpTransport(bind, remote)
+            except OSError as exc:
+                return _fail(f"cannot bind UDP {bind[0]}:{bind[1]}: {exc.strerror or exc}")
+            sockets.append(transport)
+            gcs = None
+            if args.gcs:
+                port = GCS_BIND_BASE + vid - 1
+                try:
+                    gcs = UdpTransport(("127.0.0.1", port), ("127.0.0.1", GCS_REMOTE_PORT))
+                except OSError as exc:
+                    return _fail(f"cannot bind UDP 127.0.0.1:{port}: {exc.strerror or exc}")
+                sockets.append(gcs)
+            pairs.append((transport, gcs))
 
-    def stop(signum, frame):
-        raise _Stop()
+        def stop(signum, frame):
+            raise _Stop()
 
-    signal.signal(signal.SIGINT, stop)
-    signal.signal(signal.SIGTERM, stop)
-    print(f"formation-sim: vehicle {args.id} udp {bind[0]}:{bind[1]} -> {remote[0]}:{remote[1]}"
-          f" speed {clock.speed:g}", file=sys.stderr, flush=True)
-    try:
-        run(SimAutopilot(cfg, transport, clock, gcs_transport=gcs), clock, sockets)
+        signal.signal(signal.SIGINT, stop)
+        signal.signal(signal.SIGTERM, stop)
+        for vid, bind, remote in zip(ids, binds, remotes, strict=True):
+            print(f"formation-sim: vehicle {vid} udp {bind[0]}:{bind[1]} -> {remote[0]}:{remote[1]}"
+                  f" speed {clock.speed:g}", file=sys.stderr, flush=True)
+        t0_s = clock.now()
+        aps = [SimAutopilot(cfg, transport, clock, gcs_transport=gcs, t0_s=t0_s)
+               for cfg, (transport, gcs) in zip(cfgs, pairs, strict=True)]
+        run_many(aps, clock)
     except _Stop:
         pass
     finally:
@@ -94,21 +128,32 @@ def main(argv: list[str] | None = None) -> int:
 
 
 def run(ap: SimAutopilot, clock, sockets, until_s: float | None = None) -> None:
-    """Real-time loop: wake at each outer-loop tick of the run clock, read what arrived since, catch physics up.
+    """One vehicle's real-time loop (`run_many` of one); `sockets` are only closed by the caller."""
+    run_many([ap], clock, until_s)
 
-    One wake-up per outer tick (100 per second at the default 100 Hz), whatever the input rate: a wake-up
-    costs 40-55 us of CPU on the development VM, and waking for every datagram as well doubled them under a
-    100 Hz setpoint stream. Nothing is lost by waiting: a setpoint is first used by the outer loop at its next
-    tick either way (PX4's controllers too run on their own schedule); what does move is a reply (COMMAND_ACK,
-    PARAM_VALUE, TIMESYNC), which leaves up to one outer period (10 ms) later than on arrival. `sockets` are
-    only closed by the caller."""
-    n_pos, dt, t0 = ap.n_pos, ap.dt, ap.t0_s
-    while until_s is None or ap.t_s < until_s:
-        ap.advance(clock.now())
-        # The outer tick at step k runs when physics steps out of k: a step index on a tick boundary is a tick
-        # still to run, so wake one physics step after the next boundary (not a period after it: late telemetry).
-        k = ap.step_index
-        wait = clock.wall_until(t0 + (-(-k // n_pos) * n_pos + 1) * dt)
+
+def run_many(aps: list[SimAutopilot], clock, until_s: float | None = None) -> None:
+    """Real-time loop: wake at each outer-loop tick of the run clock, read what arrived since, catch physics up,
+    for every vehicle of the process in turn.
+
+    One wake-up per outer tick (100 per second at the default 100 Hz), whatever the input rate and however many
+    vehicles: a wake-up costs 40-55 us of CPU on the development VM, and waking for every datagram as well
+    doubled them under a 100 Hz setpoint stream. Nothing is lost by waiting: a setpoint is first used by the
+    outer loop at its next tick either way (PX4's controllers too run on their own schedule); what does move is a
+    reply (COMMAND_ACK, PARAM_VALUE, TIMESYNC), which leaves up to one outer period (10 ms) later than on
+    arrival. Vehicles built with one t0_s share their tick boundaries, so the loop wakes once for all of them."""
+    while until_s is None or min(ap.t_s for ap in aps) < until_s:
+        now = clock.now()
+        wake = None
+        for ap in aps:
+            ap.advance(now)
+            # The outer tick at step k runs when physics steps out of k: a step index on a tick boundary is a tick
+            # still to run, so wake one physics step after the next boundary (not a period after: late telemetry).
+            k, n_pos = ap.step_index, ap.n_pos
+            due = ap.t0_s + (-(-k // n_pos) * n_pos + 1) * ap.dt
+            if wake is None or due < wake:
+                wake = due
+        wait = clock.wall_until(wake)
         if wait > 0:
             time.sleep(wait)
 

@@ -116,3 +116,33 @@ def test_router_with_inproc_or_secure_is_refused_in_one_line(tmp_path, extra):
     r = launch(out, "--router", *extra)
     assert r.returncode == 2 and len(r.stderr.strip().splitlines()) == 1 and "--router" in r.stderr
     assert not (out / "logs").exists()
+
+
+@pytest.mark.slow
+def test_two_vehicles_in_one_sim_process_fly_the_same_formation(tmp_path):
+    out = tmp_path / "k2"
+    marker = str(out / "scenario.toml")
+    try:
+        r = launch(out, "--speed", "3", "--port-offset", "310", "--sims-per-process", "2")
+        assert r.returncode == 0, r.stderr
+        rep = json.loads((out / "report.json").read_text())
+        assert rep["formation_error_m"]["final"] < 0.10 and rep["convergence_time_s"] is not None
+        for v in rep["vehicles"].values():
+            assert v["altitude_error_final_m"] < 0.10 and v["failsafe"] is None
+        logs = sorted(p.name for p in (out / "logs").iterdir() if p.name.startswith("sim"))
+        assert logs == ["sims-2-3.log"]  # one simulator process for both vehicles
+        text = (out / "logs" / "sims-2-3.log").read_text()
+        assert "vehicle 2 udp 127.0.0.1:14891 -> 127.0.0.1:14851" in text
+        assert "vehicle 3 udp 127.0.0.1:14892 -> 127.0.0.1:14852" in text
+        assert pids_with(marker) == []
+    finally:
+        kill_all(marker)
+
+
+@pytest.mark.parametrize(("extra", "needle"), [(["--sims-per-process", "0"], "must be >= 1"),
+                                               (["--sims-per-process", "2", "--inproc"], "--inproc has none")])
+def test_bad_sims_per_process_is_refused_in_one_line(tmp_path, extra, needle):
+    out = tmp_path / "no"
+    r = launch(out, *extra)
+    assert r.returncode == 2 and len(r.stderr.strip().splitlines()) == 1 and needle in r.stderr, r.stderr
+    assert not (out / "logs").exists()

@@ -78,6 +78,9 @@ def test_cli_bad_input_is_one_line_and_exit_2(tmp_path: Path):
         (["--scenario", str(bad), "--id", "x"], "--id"),
         (["--scenario", str(bad)], "--id"),
         (["--scenario", str(bad), "--id", "2", "--speed", "0"], "speed"),
+        (["--scenario", str(bad), "--id", "2", "--id", "2"], "--id 2 given twice"),
+        (["--scenario", str(bad), "--id", "2", "--id", "3", "--bind", "127.0.0.1:9"],
+         "--bind given 1 time(s) for 2 --id(s)"),
     ]
     for args, needle in cases:
         r = _run_sim(*args)
@@ -166,3 +169,76 @@ def test_process_failsafe_fires_1_0_to_1_5_s_after_the_last_setpoint(tmp_path: P
         proc.terminate()
         proc.wait(timeout=5.0)
         link.close()
+
+
+TWO = GOOD + """
+[[vehicles]]
+id = 3
+role = "follower"
+start = [-1.0, 0.0, 0.0]
+"""
+
+
+def _voluntary_switches(pid: int) -> int:
+    """Voluntary context switches of the main thread: one per wake-up from a sleep."""
+    for line in Path(f"/proc/{pid}/task/{pid}/status").read_text().splitlines():
+        if line.startswith("voluntary_ctxt_switches:"):
+            return int(line.split()[1])
+    raise AssertionError("no voluntary_ctxt_switches")
+
+
+def test_one_process_simulates_two_vehicles_on_their_own_ports_with_one_wake_up_per_tick(tmp_path: Path):
+    """`--id 2 --id 3`: each vehicle talks on its own port pair with its own system id, is armed alone, and the
+    process wakes once per outer tick for both (100 Hz outer loop: ~100 wake-ups a second, not ~200)."""
+    from sim.testing import Client
+    from sim.transport import UdpTransport
+
+    scen = tmp_path / "s.toml"
+    scen.write_text(TWO)
+    ports = {vid: (free_udp_port(), free_udp_port()) for vid in (2, 3)}  # (client, sim)
+    links = {vid: UdpTransport(("127.0.0.1", c), ("127.0.0.1", s)) for vid, (c, s) in ports.items()}
+    proc = subprocess.Popen([sys.executable, "-m", "sim.main", "--scenario", str(scen), "--id", "2", "--id", "3",
+                             "--bind", f"127.0.0.1:{ports[2][1]}", "--bind", f"127.0.0.1:{ports[3][1]}",
+                             "--remote", f"127.0.0.1:{ports[2][0]}", "--remote", f"127.0.0.1:{ports[3][0]}"],
+                            stderr=subprocess.PIPE, text=True)
+    clients = {vid: Client(links[vid], vid) for vid in (2, 3)}
+    try:
+        deadline = time.monotonic() + 10.0
+        while not all(c.of_type("HEARTBEAT") for c in clients.values()) and time.monotonic() < deadline:
+            for c in clients.values():
+                c.poll()
+            time.sleep(0.01)
+        for vid, c in clients.items():
+            assert {m.get_srcSystem() for m in c.received} == {vid}  # nothing of the other vehicle's
+        clients[3].command(mavlink.MAV_CMD_COMPONENT_ARM_DISARM, 1)
+        armed = None
+        while armed is None and time.monotonic() < deadline:
+            for c in clients.values():
+                c.poll()
+            beats = [m for m in clients[3].of_type("HEARTBEAT")
+                     if m.base_mode & mavlink.MAV_MODE_FLAG_SAFETY_ARMED]
+            armed = beats[-1] if beats else None
+            time.sleep(0.01)
+        assert armed is not None
+        clients[2].received.clear()
+        t_end = time.monotonic() + 1.5
+        while time.monotonic() < t_end:
+            clients[2].poll()
+            time.sleep(0.02)
+        assert clients[2].of_type("HEARTBEAT")
+        assert not any(m.base_mode & mavlink.MAV_MODE_FLAG_SAFETY_ARMED for m in clients[2].of_type("HEARTBEAT"))
+        w0, t0 = _voluntary_switches(proc.pid), time.monotonic()
+        time.sleep(2.0)
+        rate = (_voluntary_switches(proc.pid) - w0) / (time.monotonic() - t0)
+        assert 60.0 < rate < 140.0, rate  # one sleep per 10 ms outer tick for both vehicles
+        proc.send_signal(signal.SIGTERM)
+        assert proc.wait(timeout=5.0) == 0
+        err = proc.stderr.read()
+        assert "vehicle 2 udp" in err and "vehicle 3 udp" in err and "Traceback" not in err
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait()
+        proc.stderr.close()
+        for link in links.values():
+            link.close()

@@ -286,6 +286,9 @@ def run(n: int, rate_hz: float, duration_s: float, port_offset: int = 5000, log=
             "topology": topology,
             "sim_kernel": "numba" if sim_numba else "python",
             "sims_per_process": sims_per_process,
+            # agents whose statuses bracket the window (the rate, miss and probe figures are theirs), and processes
+            # that exited meanwhile: a run with fewer than N or any exit is not a whole fleet's figure
+            "agents_reporting": len(rates), "exited": len(problems),
             "router_cpu_percent": round(sum(cpu[p] for p in others), 2) if others else None,  # in the total
         }
         log("cpu % per agent: " + ", ".join(f"{name.split('-')[1]}: {cpu[pid]:.2f}" for name, pid in agents.items()))

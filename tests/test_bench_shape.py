@@ -39,7 +39,8 @@ def test_scale_shape(n, topology, sims_per_process):
     assert set(r) == {"vehicles", "rate_hz", "duration_s", "achieved_rate_hz", "deadline_miss_fraction",
                       "state_age_ms", "e2e_latency_ms", "cpu_percent", "rss_mb", "zenoh_baseline_us",
                       "formation_error_final_m", "topology", "router_cpu_percent", "sim_kernel",
-                      "sims_per_process"}
+                      "sims_per_process", "agents_reporting", "exited"}
+    assert r["agents_reporting"] == n and r["exited"] == 0
     assert r["sims_per_process"] == sims_per_process and r["cpu_percent"]["sim_mean"] > 0
     assert r["topology"] == topology and (r["router_cpu_percent"] is None) == (topology == "mesh")
     assert set(r["achieved_rate_hz"]) == {"min", "p50"} and set(r["state_age_ms"]) == {"p50", "p99", "max"}

@@ -4,7 +4,7 @@
     formation-sim --scenario S --id I --id J ... [--bind H:P --bind H:P ...] [--remote H:P ...]
 
 SimAutopilot + UdpTransport per vehicle + a loop on absolute deadlines of the run clock: it sleeps until the
-next outer-loop tick, reads what arrived meanwhile and catches the physics up to the clock (`run`). With several
+next outer-loop tick, reads what arrived meanwhile and catches the physics up to the clock (`run_many`). With several
 `--id`s one process simulates them all, each with its own ports and MAVLink system id, as one Gazebo serves many
 PX4 SITL instances; they share the wake-ups (one per outer tick for all, not one per vehicle), which is what a
 vehicle's simulation costs most on a loaded machine (docs/PERFORMANCE.md). `--bind` / `--remote`, when given,
@@ -125,11 +125,6 @@ def main(argv: list[str] | None = None) -> int:
         for s in sockets:
             s.close()
     return 0
-
-
-def run(ap: SimAutopilot, clock, sockets, until_s: float | None = None) -> None:
-    """One vehicle's real-time loop (`run_many` of one); `sockets` are only closed by the caller."""
-    run_many([ap], clock, until_s)
 
 
 def run_many(aps: list[SimAutopilot], clock, until_s: float | None = None) -> None:

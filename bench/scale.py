@@ -44,6 +44,7 @@ from launcher.launch import (
     sim_argv,
     sim_groups,
     sim_process_name,
+    vehicle_cpus,
 )
 from launcher.metrics import edge_errors_now
 from launcher.sequence import RunAborted, Sequencer
@@ -116,15 +117,18 @@ class BenchFleet(MultiProcessFleet):
         off = self.opts.port_offset
         ports = {v.id: (AGENT_PORT_BASE + v.id - 1 + off, AGENT_PORT_BASE + SIM_PORT_SHIFT + v.id - 1 + off)
                  for v in self.sc.vehicles}
-        for ids in sim_groups(self.sc.vehicles, self.opts.sims_per_process):
-            child = self.sup.spawn(sim_process_name(ids), sim_argv(py, scen, ids, ports) + clock_args, env)
+        cpus = self.pinned_cpus()
+        for ids in sim_groups(self.sc.vehicles, self.opts.sims_per_process, len(cpus or [0])):
+            child = self.sup.spawn(sim_process_name(ids), sim_argv(py, scen, ids, ports) + clock_args, env,
+                                   cpus=cpus and vehicle_cpus(ids, cpus))
             self.children_by_role["sim"].append(child)
             self.sim_vehicles[child.pid] = len(ids)
         for v in self.sc.vehicles:
             n = v.id - 1
             argv = [py, "-m", "agent.main", "--scenario", scen, "--id", str(v.id), "--mavlink",
                     f"udpin:127.0.0.1:{AGENT_PORT_BASE + n + off}"] + clock_args
-            self.children_by_role["agent"].append(self.sup.spawn(f"agent-{v.id}", argv, env))
+            self.children_by_role["agent"].append(self.sup.spawn(f"agent-{v.id}", argv, env,
+                                                                 cpus=cpus and vehicle_cpus([v.id], cpus)))
 
 
 def _hist_diff(a: dict | None, b: dict | None) -> dict[int, int]:
@@ -171,7 +175,7 @@ def topology_for(n: int, topology: str = "auto") -> str:
 
 def run(n: int, rate_hz: float, duration_s: float, port_offset: int = 5000, log=None,
         error_s: float = ERROR_S, topology: str = "auto", keep_logs: str | None = None,
-        sim_numba: bool = False, sims_per_process: int = 1) -> dict:
+        sim_numba: bool = False, sims_per_process: int = 1, pin_cpus: bool = False) -> dict:
     log = log or (lambda msg: None)
     topology = topology_for(n, topology)
     if sim_numba:
@@ -192,7 +196,8 @@ def run(n: int, rate_hz: float, duration_s: float, port_offset: int = 5000, log=
             f.write("\n[comms]\nmax_clock_offset_ms = 1000.0\n")
         # The launcher's --router: the run's scenario then makes every session a client of that router.
         opts = LaunchOptions(scenario=str(src), out=str(d / "run"), port_offset=port_offset, quiet=True,
-                             router=topology == "router", sims_per_process=sims_per_process)
+                             router=topology == "router", sims_per_process=sims_per_process,
+                             pin_cpus=pin_cpus)
         sc, out = prepare(opts)
         plan = FormationPlan(sc)
         sup = Supervisor(out / "logs")
@@ -285,7 +290,7 @@ def run(n: int, rate_hz: float, duration_s: float, port_offset: int = 5000, log=
             "formation_error_final_m": None if err is None else round(err, 4),
             "topology": topology,
             "sim_kernel": "numba" if sim_numba else "python",
-            "sims_per_process": sims_per_process,
+            "sims_per_process": sims_per_process, "pin_cpus": pin_cpus,
             # agents whose statuses bracket the window (the rate, miss and probe figures are theirs), and processes
             # that exited meanwhile: a run with fewer than N or any exit is not a whole fleet's figure
             "agents_reporting": len(rates), "exited": len(problems),
@@ -351,6 +356,7 @@ def main(argv=None) -> int:
     ap.add_argument("--sim-numba", action="store_true", help="the sims' inner loop numba-compiled (the 'fast' extra)")
     ap.add_argument("--sims-per-process", type=int, default=1, metavar="K",
                     help="K simulated vehicles per formation-sim process (default 1: a sim per vehicle)")
+    ap.add_argument("--pin-cpus", action="store_true", help="vehicle i's agent and sim on CPU (i - 1) mod CPUs")
     ap.add_argument("--json", action="store_true")
     a = ap.parse_args(argv)
     if a.sims_per_process < 1:
@@ -360,7 +366,7 @@ def main(argv=None) -> int:
         res = run(a.vehicles, a.rate, a.duration, a.port_offset,
                   log=None if a.json else (lambda m: print(f"[bench.scale] {m}", file=sys.stderr, flush=True)),
                   error_s=a.error_s, topology=a.topology, keep_logs=a.keep_logs, sim_numba=a.sim_numba,
-                  sims_per_process=a.sims_per_process)
+                  sims_per_process=a.sims_per_process, pin_cpus=a.pin_cpus)
     except (RunAborted, RuntimeError) as e:
         print(f"bench.scale: {a.vehicles} vehicles at {a.rate:g} Hz did not fly: {e}", file=sys.stderr)
         return 1

@@ -43,12 +43,14 @@ def cmd_launch(args) -> int:
         return _fail("--workers splits the lockstep run (--inproc) over processes; add --inproc")
     if args.sims_per_process < 1:
         return _fail(f"--sims-per-process must be >= 1, got {args.sims_per_process}")
+    if args.pin_cpus and args.inproc:
+        return _fail("--pin-cpus places the processes of a multi-process run; --inproc has none")
     if args.sims_per_process != 1 and args.inproc:
         return _fail("--sims-per-process groups the simulator processes of a multi-process run; --inproc has none")
     kw = dict(scenario=args.scenario, out=args.out, speed=args.speed, inproc=args.inproc, overrides=tuple(args.set),
               force=args.force, overwrite=args.overwrite, port_offset=args.port_offset, quiet=args.quiet,
               secure=args.secure, router=args.router, workers=args.workers,
-              sims_per_process=args.sims_per_process)
+              sims_per_process=args.sims_per_process, pin_cpus=args.pin_cpus)
     return run_launch(LaunchOptions(**kw))
 
 
@@ -133,6 +135,8 @@ def build_parser() -> argparse.ArgumentParser:
     la.add_argument("--sims-per-process", type=int, default=1, metavar="K", help="simulate K vehicles in each "
                     "formation-sim process (default 1, as PX4 SITL runs one instance per vehicle; more share "
                     "wake-ups and save CPU, docs/PERFORMANCE.md)")
+    la.add_argument("--pin-cpus", action="store_true", help="confine vehicle i's agent and simulator to CPU "
+                    "(i - 1) mod the CPUs this launcher may use, so each pair shares one CPU's caches")
     la.set_defaults(func=cmd_launch)
     cm = sub.add_parser("cmd", help="broadcast an operator command to a fleet and report who acknowledged")
     cm.add_argument("command", choices=("takeoff", "start", "land", "hold", "goto"))

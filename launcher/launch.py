@@ -51,6 +51,7 @@ class LaunchOptions:
     router: bool = False  # every session a client of one local `formation router` instead of a peer mesh
     workers: int = 1  # --inproc: the lockstep run split over this many processes (launcher/inproc_workers.py)
     sims_per_process: int = 1  # simulated vehicles per formation-sim process (sim/main.py: shared wake-ups)
+    pin_cpus: bool = False  # each vehicle's agent and sim on one CPU (vehicle_cpus)
     extra_agent_args: tuple[str, ...] = field(default_factory=tuple)
 
 
@@ -117,11 +118,16 @@ def _check_sim_sections(raw: dict, source: str, sc: Scenario) -> None:
 # ------------------------------------------------------------------------------------------ multi-process
 
 
-def sim_groups(vehicles, per_process: int) -> list[list[int]]:
+def sim_groups(vehicles, per_process: int, n_cpus: int = 1) -> list[list[int]]:
     """The simulated (non-virtual) vehicles' ids, in id order, in groups of per_process: one formation-sim
-    process each (one, the PX4 SITL shape, by default)."""
+    process each (one, the PX4 SITL shape, by default). With n_cpus > 1 (--pin-cpus) a group only holds vehicles
+    of one CPU (vehicle_cpus), so the process can be pinned with their agents."""
     ids = [v.id for v in vehicles if v.role != "virtual"]
-    return [ids[i:i + per_process] for i in range(0, len(ids), per_process)]
+    out = []
+    for cpu in range(n_cpus):
+        mine = [vid for vid in ids if (vid - 1) % n_cpus == cpu]
+        out += [mine[i:i + per_process] for i in range(0, len(mine), per_process)]
+    return sorted(out)
 
 
 def sim_argv(py: str, scen: str, ids: list[int], ports: dict[int, tuple[int, int]]) -> list[str]:
@@ -136,8 +142,20 @@ def sim_argv(py: str, scen: str, ids: list[int], ports: dict[int, tuple[int, int
     return argv
 
 
+def vehicle_cpus(ids: list[int], cpus: list[int]) -> frozenset[int] | None:
+    """The CPUs a process serving the vehicles `ids` is confined to with --pin-cpus: vehicle i's is
+    cpus[(i - 1) % len(cpus)], so an agent and its sim share one CPU's caches; None (no confinement) when that is
+    every CPU anyway."""
+    mine = frozenset(cpus[(vid - 1) % len(cpus)] for vid in ids)
+    return None if mine == frozenset(cpus) else mine
+
+
 def sim_process_name(ids: list[int]) -> str:
-    return f"sim-{ids[0]}" if len(ids) == 1 else f"sims-{ids[0]}-{ids[-1]}"
+    if len(ids) == 1:
+        return f"sim-{ids[0]}"
+    if ids == list(range(ids[0], ids[-1] + 1)):
+        return f"sims-{ids[0]}-{ids[-1]}"
+    return "sims-" + "+".join(map(str, ids))
 
 
 class MultiProcessFleet:
@@ -198,9 +216,11 @@ class MultiProcessFleet:
             + self._zenoh_args("recorder"), env))
         max_vid = max(self.sc.ids)
         ports = {v.id: mavlink_ports(v.id, max_vid, self.opts.port_offset) for v in self.sc.vehicles}
-        for ids in sim_groups(self.sc.vehicles, self.opts.sims_per_process):
+        cpus = self.pinned_cpus()
+        for ids in sim_groups(self.sc.vehicles, self.opts.sims_per_process, len(cpus or [0])):
             self.children_by_role["sim"].append(self.sup.spawn(
-                sim_process_name(ids), sim_argv(py, scen, ids, ports) + clock_args, env))
+                sim_process_name(ids), sim_argv(py, scen, ids, ports) + clock_args, env,
+                cpus=cpus and vehicle_cpus(ids, cpus)))
         for v in self.sc.vehicles:
             agent_port = ports[v.id][0]
             mav = v.mavlink or f"udpin:127.0.0.1:{agent_port}"
@@ -209,7 +229,11 @@ class MultiProcessFleet:
             if v.role != "virtual":
                 argv += ["--mavlink", mav]
             self.children_by_role["agent"].append(self.sup.spawn(f"agent-{v.id}", argv + list(
-                self.opts.extra_agent_args), env))
+                self.opts.extra_agent_args), env, cpus=cpus and vehicle_cpus([v.id], cpus)))
+
+    def pinned_cpus(self) -> list[int] | None:
+        """--pin-cpus: the CPUs this launcher may use (its own affinity), else None."""
+        return sorted(os.sched_getaffinity(0)) if self.opts.pin_cpus else None
 
     # FleetIO
     def now(self) -> float:

@@ -32,16 +32,17 @@ def test_agent_shape():
         assert isinstance(r[k], float) and r[k] > 0, k
 
 
-@pytest.mark.parametrize("n,topology,sims_per_process", [(2, "mesh", 1), (2, "router", 2)])
-def test_scale_shape(n, topology, sims_per_process):
+@pytest.mark.parametrize("n,topology,sims_per_process,pin", [(2, "mesh", 1, False), (2, "router", 2, True)])
+def test_scale_shape(n, topology, sims_per_process, pin):
     r = _run("bench.scale", "--vehicles", str(n), "--rate", "50", "--duration", "1", "--error-s", "0.5",
-             "--topology", topology, "--sims-per-process", str(sims_per_process), timeout=90.0)
+             "--topology", topology, "--sims-per-process", str(sims_per_process), *(["--pin-cpus"] if pin else []),
+             timeout=90.0)
     assert set(r) == {"vehicles", "rate_hz", "duration_s", "achieved_rate_hz", "deadline_miss_fraction",
                       "state_age_ms", "e2e_latency_ms", "cpu_percent", "rss_mb", "zenoh_baseline_us",
                       "formation_error_final_m", "topology", "router_cpu_percent", "sim_kernel",
-                      "sims_per_process", "agents_reporting", "exited"}
+                      "sims_per_process", "agents_reporting", "exited", "pin_cpus"}
     assert r["agents_reporting"] == n and r["exited"] == 0
-    assert r["sims_per_process"] == sims_per_process and r["cpu_percent"]["sim_mean"] > 0
+    assert r["sims_per_process"] == sims_per_process and r["cpu_percent"]["sim_mean"] > 0 and r["pin_cpus"] == pin
     assert r["topology"] == topology and (r["router_cpu_percent"] is None) == (topology == "mesh")
     assert set(r["achieved_rate_hz"]) == {"min", "p50"} and set(r["state_age_ms"]) == {"p50", "p99", "max"}
     assert set(r["e2e_latency_ms"]) == {"p50", "p99"}

@@ -140,8 +140,9 @@ def test_two_vehicles_in_one_sim_process_fly_the_same_formation(tmp_path):
 
 
 @pytest.mark.parametrize(("extra", "needle"), [(["--sims-per-process", "0"], "must be >= 1"),
-                                               (["--sims-per-process", "2", "--inproc"], "--inproc has none")])
-def test_bad_sims_per_process_is_refused_in_one_line(tmp_path, extra, needle):
+                                               (["--sims-per-process", "2", "--inproc"], "--inproc has none"),
+                                               (["--pin-cpus", "--inproc"], "--pin-cpus places the processes")])
+def test_process_placement_options_are_refused_in_one_line_when_they_cannot_apply(tmp_path, extra, needle):
     out = tmp_path / "no"
     r = launch(out, *extra)
     assert r.returncode == 2 and len(r.stderr.strip().splitlines()) == 1 and needle in r.stderr, r.stderr

@@ -1,9 +1,11 @@
 """The launcher as a user runs it: refusals before anything starts, and no orphans when it is killed."""
 
+import os
 import signal
 import subprocess
 import sys
 from pathlib import Path
+from types import SimpleNamespace
 
 from tests.procutil import kill_all, pids_with, wait_for
 
@@ -85,3 +87,33 @@ def test_mavlink_ports_follow_px4_and_never_collide():
         agents = {mavlink_ports(v, max_vid)[0] for v in range(1, max_vid + 1)}
         sims = {mavlink_ports(v, max_vid)[1] for v in range(1, max_vid + 1)}
         assert len(agents) == len(sims) == max_vid and not agents & sims
+
+
+def test_pinned_vehicles_share_a_cpu_with_their_sim_and_spread_over_the_cpus():
+    from launcher.launch import sim_groups, sim_process_name, vehicle_cpus
+
+    cpus = [0, 1, 2, 3]
+    assert [vehicle_cpus([v], cpus) for v in (1, 2, 4, 5)] == [{0}, {1}, {3}, {0}]
+    assert vehicle_cpus([1, 2], cpus) == {0, 1}  # a sim of vehicles 1 and 2 runs where their agents do
+    assert vehicle_cpus([1, 2, 3, 4], cpus) is None  # all of them: nothing to confine
+    assert vehicle_cpus([3], [5]) is None  # one CPU
+    vehicles = [SimpleNamespace(id=1, role="virtual")] + [SimpleNamespace(id=i, role="follower") for i in (2, 3, 4)]
+    assert sim_groups(vehicles, 2) == [[2, 3], [4]]  # a virtual leader has no simulator
+    assert sim_groups(vehicles, 2, n_cpus=2) == [[2, 4], [3]]  # pinned: a process's vehicles share their CPU
+    assert sim_process_name([2, 3]) == "sims-2-3" and sim_process_name([2, 4]) == "sims-2+4"
+    assert sim_process_name([1, 3, 5]) == "sims-1+3+5" and sim_process_name([7]) == "sim-7"
+
+
+def test_spawn_confines_a_child_and_all_its_threads_to_the_given_cpus(tmp_path):
+    from launcher.supervise import Supervisor
+
+    cpu = min(os.sched_getaffinity(0))
+    code = ("import os, threading, time; t = threading.Thread(target=time.sleep, args=(0.2,)); t.start(); "
+            "print(sorted(os.sched_getaffinity(0)), sorted(os.sched_getaffinity(t.native_id)), flush=True); t.join()")
+    sup = Supervisor(tmp_path / "logs")
+    try:
+        child = sup.spawn("probe", [sys.executable, "-c", code], cpus=frozenset({cpu}))
+        assert child.popen.wait(timeout=10) == 0
+        assert child.log_path.read_text().strip() == f"[{cpu}] [{cpu}]"
+    finally:
+        sup.stop()

@@ -36,6 +36,7 @@ from pathlib import Path
 from agent.formation import FormationPlan
 from bench.scenario_gen import write
 from launcher.launch import (
+    AGENT_DEATH_SIGNAL,
     AGENT_PORT_BASE,
     LaunchOptions,
     MultiProcessFleet,
@@ -128,7 +129,8 @@ class BenchFleet(MultiProcessFleet):
             argv = [py, "-m", "agent.main", "--scenario", scen, "--id", str(v.id), "--mavlink",
                     f"udpin:127.0.0.1:{AGENT_PORT_BASE + n + off}"] + clock_args
             self.children_by_role["agent"].append(self.sup.spawn(f"agent-{v.id}", argv, env,
-                                                                 cpus=cpus and vehicle_cpus([v.id], cpus)))
+                                                                 cpus=cpus and vehicle_cpus([v.id], cpus),
+                                                                 death_signal=AGENT_DEATH_SIGNAL))
 
 
 def _hist_diff(a: dict | None, b: dict | None) -> dict[int, int]:

@@ -25,6 +25,12 @@ from launcher.supervise import Supervisor, tail
 AGENT_PORT_BASE = 14540  # PX4 SITL convention: the offboard client of instance n listens on 14540 + n
 SIM_PORT_BASE = 14580  # ... and PX4 instance n binds 14580 + n
 MAX_ID = 250
+# What an agent gets when the launcher dies (SIGKILLed, crashed): SIGKILL, not SIGTERM. The simulators get
+# SIGTERM and exit at once, so an agent's landing on exit has nothing left to land; and twice in the last six
+# clean-clone CI runs an agent ignored that SIGTERM (its main thread in a futex wait, its shutdown watchdog never
+# armed, no output), which left an orphan. The recorder keeps SIGTERM: it must close the log. A launcher that
+# stops normally still sends SIGINT / SIGTERM first (Supervisor.stop); a deployed agent is not its child.
+AGENT_DEATH_SIGNAL = signal.SIGKILL
 ROUTER_PORT = 7447  # --router: Zenoh's default router port (+ --port-offset)
 
 
@@ -229,7 +235,8 @@ class MultiProcessFleet:
             if v.role != "virtual":
                 argv += ["--mavlink", mav]
             self.children_by_role["agent"].append(self.sup.spawn(f"agent-{v.id}", argv + list(
-                self.opts.extra_agent_args), env, cpus=cpus and vehicle_cpus([v.id], cpus)))
+                self.opts.extra_agent_args), env, cpus=cpus and vehicle_cpus([v.id], cpus),
+                death_signal=AGENT_DEATH_SIGNAL))
 
     def pinned_cpus(self) -> list[int] | None:
         """--pin-cpus: the CPUs this launcher may use (its own affinity), else None."""

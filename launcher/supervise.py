@@ -19,16 +19,16 @@ from pathlib import Path
 PR_SET_PDEATHSIG = 1
 
 
-def _die_with_parent(parent_pid: int, cpus: frozenset[int] | None = None):
-    """preexec_fn: ask the kernel to SIGTERM this child when the launcher dies (and close the race); with cpus,
-    confine the child to them before it starts (every thread it makes inherits that)."""
+def _die_with_parent(parent_pid: int, cpus: frozenset[int] | None = None, death_signal: int = signal.SIGTERM):
+    """preexec_fn: ask the kernel to send death_signal to this child when the launcher dies (and close the race);
+    with cpus, confine the child to them before it starts (every thread it makes inherits that)."""
 
     def hook():
         if cpus:
             os.sched_setaffinity(0, cpus)
         try:
             libc = ctypes.CDLL("libc.so.6", use_errno=True)
-            libc.prctl(PR_SET_PDEATHSIG, signal.SIGTERM, 0, 0, 0)
+            libc.prctl(PR_SET_PDEATHSIG, death_signal, 0, 0, 0)
         except OSError:
             pass
         if os.getppid() != parent_pid:  # the launcher died before prctl took effect
@@ -65,14 +65,14 @@ class Supervisor:
         self.children: list[Child] = []
 
     def spawn(self, name: str, argv: list[str], env: dict[str, str] | None = None,
-              cpus: frozenset[int] | None = None) -> Child:
+              cpus: frozenset[int] | None = None, death_signal: int = signal.SIGTERM) -> Child:
         self.log_dir.mkdir(parents=True, exist_ok=True)
         log_path = self.log_dir / f"{name}.log"
         with open(log_path, "ab") as log:
             popen = subprocess.Popen(
                 argv, stdin=subprocess.DEVNULL, stdout=log, stderr=subprocess.STDOUT,
                 env={**os.environ, **(env or {})}, start_new_session=True,
-                preexec_fn=_die_with_parent(os.getpid(), cpus),
+                preexec_fn=_die_with_parent(os.getpid(), cpus, death_signal),
             )
         child = Child(name, popen, log_path)
         self.children.append(child)

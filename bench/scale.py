@@ -35,26 +35,12 @@ from pathlib import Path
 
 from agent.formation import FormationPlan
 from bench.scenario_gen import write
-from launcher.launch import (
-    AGENT_DEATH_SIGNAL,
-    AGENT_PORT_BASE,
-    LaunchOptions,
-    MultiProcessFleet,
-    prepare,
-    router_endpoint,
-    sim_argv,
-    sim_groups,
-    sim_process_name,
-    vehicle_cpus,
-)
+from launcher.launch import LaunchError, LaunchOptions, MultiProcessFleet, prepare, router_endpoint
 from launcher.metrics import edge_errors_now
 from launcher.sequence import RunAborted, Sequencer
 from launcher.supervise import Supervisor
 
 WINDOW_LEAD_S = 0.5
-# The launcher's PX4-style ports (agents 14540 + n, sims 14580 + n) collide beyond 40 vehicles: here the sims
-# bind 1000 above the agents instead.
-SIM_PORT_SHIFT = 1000
 ROUTER_ABOVE = 16  # --topology auto: a peer mesh up to this many vehicles, one router beyond
 ROUTER_NICE = -10  # a root benchmark raises the router's priority (BenchFleet, why)
 ERROR_S = 2.0
@@ -93,10 +79,6 @@ class BenchFleet(MultiProcessFleet):
 
     sim_numba = False  # the sims' inner-loop kernel compiled (sim.kernel, FORMATION_SIM_NUMBA)
 
-    def __init__(self, *args, **kw):
-        super().__init__(*args, **kw)
-        self.sim_vehicles: dict[int, int] = {}  # sim process pid -> how many vehicles it simulates
-
     def start_processes(self) -> None:
         from launcher.operator import Operator
 
@@ -115,22 +97,7 @@ class BenchFleet(MultiProcessFleet):
         # The operator stands in for a ground station on its own computer: its Zenoh threads (only those: the
         # vehicles are spawned from this main thread and inherit its priority) must not starve behind the fleet.
         renice_threads(os.getpid(), ROUTER_NICE, exclude=before)
-        off = self.opts.port_offset
-        ports = {v.id: (AGENT_PORT_BASE + v.id - 1 + off, AGENT_PORT_BASE + SIM_PORT_SHIFT + v.id - 1 + off)
-                 for v in self.sc.vehicles}
-        cpus = self.pinned_cpus()
-        for ids in sim_groups(self.sc.vehicles, self.opts.sims_per_process, len(cpus or [0])):
-            child = self.sup.spawn(sim_process_name(ids), sim_argv(py, scen, ids, ports) + clock_args, env,
-                                   cpus=cpus and vehicle_cpus(ids, cpus))
-            self.children_by_role["sim"].append(child)
-            self.sim_vehicles[child.pid] = len(ids)
-        for v in self.sc.vehicles:
-            n = v.id - 1
-            argv = [py, "-m", "agent.main", "--scenario", scen, "--id", str(v.id), "--mavlink",
-                    f"udpin:127.0.0.1:{AGENT_PORT_BASE + n + off}"] + clock_args
-            self.children_by_role["agent"].append(self.sup.spawn(f"agent-{v.id}", argv, env,
-                                                                 cpus=cpus and vehicle_cpus([v.id], cpus),
-                                                                 death_signal=AGENT_DEATH_SIGNAL))
+        self._start_vehicles(py, scen, env, clock_args)
 
 
 def _hist_diff(a: dict | None, b: dict | None) -> dict[int, int]:
@@ -361,14 +328,14 @@ def main(argv=None) -> int:
     ap.add_argument("--pin-cpus", action="store_true", help="vehicle i's agent and sim on CPU (i - 1) mod CPUs")
     ap.add_argument("--json", action="store_true")
     a = ap.parse_args(argv)
-    if a.sims_per_process < 1:
-        print(f"bench.scale: --sims-per-process must be >= 1, got {a.sims_per_process}", file=sys.stderr)
-        return 2
     try:
         res = run(a.vehicles, a.rate, a.duration, a.port_offset,
                   log=None if a.json else (lambda m: print(f"[bench.scale] {m}", file=sys.stderr, flush=True)),
                   error_s=a.error_s, topology=a.topology, keep_logs=a.keep_logs, sim_numba=a.sim_numba,
                   sims_per_process=a.sims_per_process, pin_cpus=a.pin_cpus)
+    except LaunchError as e:  # refused before anything started
+        print(f"bench.scale: {e}", file=sys.stderr)
+        return 2
     except (RunAborted, RuntimeError) as e:
         print(f"bench.scale: {a.vehicles} vehicles at {a.rate:g} Hz did not fly: {e}", file=sys.stderr)
         return 1

@@ -41,12 +41,6 @@ def cmd_launch(args) -> int:
         return _fail(f"--workers must be >= 1, got {args.workers}")
     if args.workers != 1 and not args.inproc:
         return _fail("--workers splits the lockstep run (--inproc) over processes; add --inproc")
-    if args.sims_per_process < 1:
-        return _fail(f"--sims-per-process must be >= 1, got {args.sims_per_process}")
-    if args.pin_cpus and args.inproc:
-        return _fail("--pin-cpus places the processes of a multi-process run; --inproc has none")
-    if args.sims_per_process != 1 and args.inproc:
-        return _fail("--sims-per-process groups the simulator processes of a multi-process run; --inproc has none")
     kw = dict(scenario=args.scenario, out=args.out, speed=args.speed, inproc=args.inproc, overrides=tuple(args.set),
               force=args.force, overwrite=args.overwrite, port_offset=args.port_offset, quiet=args.quiet,
               secure=args.secure, router=args.router, workers=args.workers,

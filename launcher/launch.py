@@ -69,6 +69,13 @@ def prepare(opts: LaunchOptions) -> tuple[Scenario, Path]:
     """Validate, check convergence, create DIR and write DIR/scenario.toml. Nothing is started or overwritten
     when this fails."""
     raw = load_raw(opts.scenario, opts.overrides)
+    if opts.sims_per_process < 1:
+        raise LaunchError(f"--sims-per-process must be >= 1, got {opts.sims_per_process}")
+    if opts.inproc and opts.sims_per_process != 1:
+        raise LaunchError("--sims-per-process groups the simulator processes of a multi-process run; --inproc has "
+                          "none")
+    if opts.inproc and opts.pin_cpus:
+        raise LaunchError("--pin-cpus places the processes of a multi-process run; --inproc has none")
     if opts.router:
         if opts.secure:
             raise LaunchError("--router with --secure: a secure run already goes through its fleet router")
@@ -176,6 +183,7 @@ class MultiProcessFleet:
         self.clock = RunClock(opts.speed, self.epoch)
         self.operator = None
         self.children_by_role: dict[str, list] = {"router": [], "recorder": [], "sim": [], "agent": []}
+        self.sim_vehicles: dict[int, int] = {}  # sim process pid -> how many vehicles it simulates
 
     def _zenoh_args(self, member: str, vid: int | None = None) -> list[str]:
         if self.secure is None:
@@ -220,27 +228,27 @@ class MultiProcessFleet:
             "recorder", [py, "-m", "launcher.recorder", "--fleet", self.sc.fleet, "--out",
                          str(self.out / "log.mcap"), "--scenario", scen] + clock_args
             + self._zenoh_args("recorder"), env))
+        self._start_vehicles(py, scen, env, clock_args)
+
+    def _start_vehicles(self, py: str, scen: str, env: dict, clock_args: list[str]) -> None:
+        """The simulators (sims_per_process vehicles each) and one agent per vehicle, on PX4 SITL's ports."""
         max_vid = max(self.sc.ids)
         ports = {v.id: mavlink_ports(v.id, max_vid, self.opts.port_offset) for v in self.sc.vehicles}
-        cpus = self.pinned_cpus()
-        for ids in sim_groups(self.sc.vehicles, self.opts.sims_per_process, len(cpus or [0])):
-            self.children_by_role["sim"].append(self.sup.spawn(
-                sim_process_name(ids), sim_argv(py, scen, ids, ports) + clock_args, env,
-                cpus=cpus and vehicle_cpus(ids, cpus)))
+        # --pin-cpus: the CPUs this launcher may use (its own affinity)
+        cpus = sorted(os.sched_getaffinity(0)) if self.opts.pin_cpus else None
+        for ids in sim_groups(self.sc.vehicles, self.opts.sims_per_process, len(cpus) if cpus else 1):
+            child = self.sup.spawn(sim_process_name(ids), sim_argv(py, scen, ids, ports) + clock_args, env,
+                                   cpus=cpus and vehicle_cpus(ids, cpus))
+            self.children_by_role["sim"].append(child)
+            self.sim_vehicles[child.pid] = len(ids)
         for v in self.sc.vehicles:
-            agent_port = ports[v.id][0]
-            mav = v.mavlink or f"udpin:127.0.0.1:{agent_port}"
             argv = [py, "-m", "agent.main", "--scenario", scen, "--id", str(v.id)] + clock_args
             argv += self._zenoh_args("agent", v.id)
             if v.role != "virtual":
-                argv += ["--mavlink", mav]
+                argv += ["--mavlink", v.mavlink or f"udpin:127.0.0.1:{ports[v.id][0]}"]
             self.children_by_role["agent"].append(self.sup.spawn(f"agent-{v.id}", argv + list(
                 self.opts.extra_agent_args), env, cpus=cpus and vehicle_cpus([v.id], cpus),
                 death_signal=AGENT_DEATH_SIGNAL))
-
-    def pinned_cpus(self) -> list[int] | None:
-        """--pin-cpus: the CPUs this launcher may use (its own affinity), else None."""
-        return sorted(os.sched_getaffinity(0)) if self.opts.pin_cpus else None
 
     # FleetIO
     def now(self) -> float:

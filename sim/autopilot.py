@@ -99,6 +99,7 @@ class SimAutopilot:
         self.rejected_setpoints = 0
         self.handler_errors = 0
         self.last_reject_reason = ""
+        self.received_t_s = self.t0_s  # run time the input being handled is stamped with (advance() sets it)
 
     # ------------------------------------------------------------------------------ public API
     @property
@@ -106,12 +107,19 @@ class SimAutopilot:
         """Physics time (run clock seconds)."""
         return self.t0_s + self.step_index * self.dt
 
-    def advance(self, t_s: float, receive: bool = True) -> None:
+    def advance(self, t_s: float, receive: bool = True, received_t_s: float | None = None) -> None:
         """Handle pending MAVLink input, then simulate up to run time t_s; what that sent leaves as one datagram
         per link (as PX4 sends one loop iteration's messages on a network link).
 
         receive=False skips reading the transports: for a caller that knows nothing is pending (the
-        real-time loop after select() timed out; what arrives meanwhile wakes the next select at once)."""
+        real-time loop after select() timed out; what arrives meanwhile wakes the next select at once).
+
+        received_t_s: the run time the input read now is stamped with (a setpoint's age for the offboard-loss
+        check). The real-time loop passes its clock's now, as PX4's MAVLink receiver stamps a setpoint when it
+        reads it: after a stall of the process, physics lags the clock, and a setpoint stamped with physics time
+        would look older than COM_OF_LOSS_T once the catch-up passes it, though the stream never stopped.
+        Default: physics time (lockstep, where the input was sent at exactly that instant)."""
+        self.received_t_s = self.t_s if received_t_s is None else max(received_t_s, self.t_s)
         try:
             self._advance(t_s, receive)
         finally:

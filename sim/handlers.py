@@ -202,7 +202,7 @@ class Handlers:
         except SetpointRejected as exc:
             self._reject(exc)
             return
-        self.ap.commander.setpoint(sp, self.ap.t_s)
+        self.ap.commander.setpoint(sp, self.ap.received_t_s)
 
     def _position_target(self, target_system, target_component, frame, type_mask, pos, vel, acc, yaw,
                          yaw_rate) -> None:
@@ -215,7 +215,7 @@ class Handlers:
             return
         if sp.frame == FRAME_BODY_NED:
             sp = self._body_to_local(sp)
-        self.ap.commander.setpoint(sp, self.ap.t_s)
+        self.ap.commander.setpoint(sp, self.ap.received_t_s)
 
     def _body_to_local(self, sp: LocalSetpoint) -> LocalSetpoint:
         """BODY_NED: x forward, y right, z down at the current heading; positions relative to now."""

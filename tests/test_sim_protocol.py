@@ -255,3 +255,50 @@ def test_yaw_rate_with_local_setpoints_turns_the_heading():
     h.run(3.0, 0.02, send)
     turned = math.degrees(h.ap.yaw() - yaw0)
     assert turned == pytest.approx(60.0, abs=6.0)
+
+
+class _StallingClock:
+    """A run clock for sim.main.run_many that never sleeps: each wait moves time on to the wake-up asked for,
+    once jumping `stall_s` further (the process starved of CPU). The offboard client sends a setpoint every
+    20 ms of run time meanwhile, so the stalled stretch's setpoints queue in the transport, as in a socket."""
+
+    def __init__(self, t_s: float, client, stall_at_s: float, stall_s: float):
+        self.t, self.client, self.stall_at_s, self.stall_s = t_s, client, stall_at_s, stall_s
+        self.next_sp_t = t_s
+
+    def now(self) -> float:
+        return self.t
+
+    def wall_until(self, t_s: float) -> float:
+        if self.stall_at_s is not None and t_s >= self.stall_at_s:
+            t_s, self.stall_at_s = t_s + self.stall_s, None
+        while self.next_sp_t <= t_s:
+            self.client.attitude(level_q(), HOVER)
+            self.next_sp_t += 0.02
+        self.t = max(self.t, t_s)
+        return 0.0
+
+
+def test_a_stalled_real_time_sim_keeps_offboard_when_the_setpoints_kept_coming():
+    """A sim process starved for 2 s (twice COM_OF_LOSS_T) reads the setpoints that queued meanwhile and catches
+    physics up: PX4 stamps a setpoint when its receiver reads it, so the stream never looked stale. Stamped with
+    the lagging physics time instead, the catch-up passes the newest setpoint's stamp by more than 1 s and the
+    failsafe fires (Hold) although the client never stopped."""
+    from sim.main import run_many
+
+    h = Harness(SimConfig(vehicle_id=1))
+    _offboard_hover(h)
+    t = h.t
+    clock = _StallingClock(t, h.client, stall_at_s=t + 0.5, stall_s=2.0)
+    h.ap.clock = clock
+    run_many([h.ap], clock, until_s=t + 4.0)
+    h.client.poll()
+    assert clock.now() >= t + 4.0
+    assert not h.ap.commander.failsafe
+    assert h.ap.mode_name == "Offboard"
+    # It flew the stream as a twin without the stall did (the same setpoint throughout): within a centimetre.
+    twin = Harness(SimConfig(vehicle_id=1))
+    _offboard_hover(twin)
+    twin.run(4.0, 0.02, lambda hh: hh.client.attitude(level_q(), HOVER))
+    assert not h.ap.truth.landed
+    assert h.ap.truth.position_m[2] == pytest.approx(twin.ap.truth.position_m[2], abs=0.01)

@@ -42,7 +42,6 @@ from launcher.supervise import Supervisor
 
 WINDOW_LEAD_S = 0.5
 ROUTER_ABOVE = 16  # --topology auto: a peer mesh up to this many vehicles, one router beyond
-ROUTER_NICE = -10  # a root benchmark raises the router's priority (BenchFleet, why)
 ERROR_S = 2.0
 CLK_TCK = os.sysconf("SC_CLK_TCK")
 
@@ -60,20 +59,6 @@ def rss_mb(pid: int) -> float:
     return 0.0
 
 
-def renice_threads(pid: int, nice: int, exclude: set[str] = frozenset()) -> None:
-    """setpriority on every thread of pid: on Linux PRIO_PROCESS with a pid changes that one thread only, and
-    Zenoh's runtime threads (rx, tx, net) exist as soon as a session is open. Not root: nothing changes."""
-    try:
-        tids = [int(t) for t in os.listdir(f"/proc/{pid}/task") if t not in exclude]
-    except OSError:
-        return
-    for tid in tids:
-        try:
-            os.setpriority(os.PRIO_PROCESS, tid, nice)
-        except OSError:
-            return
-
-
 class BenchFleet(MultiProcessFleet):
     """The launcher's multi-process fleet without the recorder, agents with the latency probe on."""
 
@@ -89,14 +74,8 @@ class BenchFleet(MultiProcessFleet):
                "FORMATION_SIM_NUMBA": "1" if self.sim_numba else "0"}
         clock_args = ["--epoch", repr(self.epoch), "--speed", repr(self.opts.speed)]
         if self.opts.router:
-            self._start_router(py, env)
-            # Every sample of the fleet passes through it: it must not wait behind 2N vehicle processes.
-            renice_threads(self.children_by_role["router"][0].pid, ROUTER_NICE)
-        before = set(os.listdir(f"/proc/{os.getpid()}/task"))
+            self._start_router(py, env)  # at the launcher's ROUTER_NICE
         self.operator = Operator(self.sc.fleet, self.clock, self.sc.network, watch_states=False)
-        # The operator stands in for a ground station on its own computer: its Zenoh threads (only those: the
-        # vehicles are spawned from this main thread and inherit its priority) must not starve behind the fleet.
-        renice_threads(os.getpid(), ROUTER_NICE, exclude=before)
         self._start_vehicles(py, scen, env, clock_args)
 
 

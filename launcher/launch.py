@@ -32,6 +32,9 @@ MAX_ID = 250
 # stops normally still sends SIGINT / SIGTERM first (Supervisor.stop); a deployed agent is not its child.
 AGENT_DEATH_SIGNAL = signal.SIGKILL
 ROUTER_PORT = 7447  # --router: Zenoh's default router port (+ --port-offset)
+# --router on one machine: the router's priority (nice, and its session's autogroup). Nice -10 is ~9x the weight of
+# a default session; the router needs 10-15 % of a core at 32 vehicles @ 50 Hz, so it takes no more than it uses.
+ROUTER_NICE = -10
 
 
 def mavlink_ports(vid: int, max_vid: int, offset: int = 0) -> tuple[int, int]:
@@ -198,7 +201,9 @@ class MultiProcessFleet:
             argv = [py, "-m", "launcher.secure", "router", str(self.secure["router"])]
         else:
             argv = [py, "-m", "launcher.cli", "router", "--listen", router_endpoint(self.opts)]
-        child = self.sup.spawn("router", argv, env)
+        # Every sample of the fleet passes through it: on one machine with 2N vehicle processes it must not wait
+        # behind them (docs/PERFORMANCE.md, fifth pass: 32 vehicles' state age p99 went from seconds to ~50 ms).
+        child = self.sup.spawn("router", argv, env, nice=ROUTER_NICE)
         self.children_by_role["router"].append(child)
         deadline = time.monotonic() + 10.0
         while time.monotonic() < deadline:

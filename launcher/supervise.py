@@ -19,13 +19,17 @@ from pathlib import Path
 PR_SET_PDEATHSIG = 1
 
 
-def _die_with_parent(parent_pid: int, cpus: frozenset[int] | None = None, death_signal: int = signal.SIGTERM):
+def _die_with_parent(parent_pid: int, cpus: frozenset[int] | None = None, death_signal: int = signal.SIGTERM,
+                     nice: int | None = None):
     """preexec_fn: ask the kernel to send death_signal to this child when the launcher dies (and close the race);
-    with cpus, confine the child to them before it starts (every thread it makes inherits that)."""
+    with cpus, confine the child to them before it starts (every thread it makes inherits that); with nice, give
+    it that priority (see Supervisor.spawn)."""
 
     def hook():
         if cpus:
             os.sched_setaffinity(0, cpus)
+        if nice is not None:
+            _set_nice(nice)
         try:
             libc = ctypes.CDLL("libc.so.6", use_errno=True)
             libc.prctl(PR_SET_PDEATHSIG, death_signal, 0, 0, 0)
@@ -35,6 +39,23 @@ def _die_with_parent(parent_pid: int, cpus: frozenset[int] | None = None, death_
             os._exit(1)
 
     return hook
+
+
+def _set_nice(nice: int) -> None:
+    """This process's priority, in the child between fork and exec (its own session by then). Two levels: the
+    thread's nice (inherited by every thread it starts), which weighs against the threads of its own scheduling
+    group, and, with the kernel's autogroups on, its session's group's nice (/proc/self/autogroup), which is
+    what weighs against the other sessions: every other child of the launcher is one. Raising a priority needs
+    root (CAP_SYS_NICE); without it the child runs at the default, as it would have."""
+    try:
+        os.setpriority(os.PRIO_PROCESS, 0, nice)
+    except OSError:
+        return
+    try:
+        with open("/proc/self/autogroup", "w") as f:
+            f.write(str(nice))
+    except OSError:
+        pass
 
 
 @dataclass
@@ -65,14 +86,17 @@ class Supervisor:
         self.children: list[Child] = []
 
     def spawn(self, name: str, argv: list[str], env: dict[str, str] | None = None,
-              cpus: frozenset[int] | None = None, death_signal: int = signal.SIGTERM) -> Child:
+              cpus: frozenset[int] | None = None, death_signal: int = signal.SIGTERM,
+              nice: int | None = None) -> Child:
+        """Start argv in its own session with its output in `<name>.log`; cpus confines it, death_signal is what
+        it gets when this process dies, nice its priority (thread and session group; needs root to raise)."""
         self.log_dir.mkdir(parents=True, exist_ok=True)
         log_path = self.log_dir / f"{name}.log"
         with open(log_path, "ab") as log:
             popen = subprocess.Popen(
                 argv, stdin=subprocess.DEVNULL, stdout=log, stderr=subprocess.STDOUT,
                 env={**os.environ, **(env or {})}, start_new_session=True,
-                preexec_fn=_die_with_parent(os.getpid(), cpus, death_signal),
+                preexec_fn=_die_with_parent(os.getpid(), cpus, death_signal, nice),
             )
         child = Child(name, popen, log_path)
         self.children.append(child)

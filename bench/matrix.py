@@ -153,6 +153,15 @@ def report(path: Path, figure: Path | None) -> str:
         for k in ("control_law_us", "state_encode_us", "state_decode_us", "setpoint_encode_us",
                   "startup_to_first_mavlink_s", "startup_to_first_setpoint_s"):
             lines.append(f"| {k} | {_fmt(_med(agent, k), 2)} |")
+    # One agent's CPU at 50 Hz with 3 parents (the target): the scale runs' agents with 3 parents, by fleet size.
+    three = {k: [r["cpu_percent"]["agent_by_parents"]["3"] for r in rs
+                 if "3" in r["cpu_percent"].get("agent_by_parents", {})] for k, rs in scale.items() if k[1] == 50}
+    if any(three.values()):
+        lines += ["", "| N | topology | vehicles per sim | runs | CPU of an agent with 3 parents at 50 Hz, % |",
+                  "|---|---|---|---|---|"]
+        for (n, _hz, topo, k), v in sorted(three.items()):
+            if v:
+                lines.append(f"| {n} | {topo} | {k} | {len(v)} | {statistics.median(v):.2f} |")
     errors = [r for r in rows if "error" in r]
     loads = [r["load1"] for r in rows]
     lines += ["", f"runs: {len(rows)} ({len(errors)} failed); 1-min load before a run: median "

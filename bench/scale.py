@@ -231,7 +231,9 @@ def run(n: int, rate_hz: float, duration_s: float, port_offset: int = 5000, log=
                             # per simulated vehicle: a process of K vehicles counts K times its CPU / K
                             "sim_mean": round(sum(cpu[p] for p in sims.values())
                                               / sum(fleet.sim_vehicles[p] for p in sims.values()), 2),
-                            "total": round(sum(cpu.values()), 1)},
+                            "total": round(sum(cpu.values()), 1),
+                            # the "one agent with 3 parents" target's own figure: agent CPU by its parent count
+                            "agent_by_parents": _by_parents(sc, agents, cpu)},
             "rss_mb": {"agent_max": round(rss_a, 1), "sim_max": round(rss_s, 1)},
             "zenoh_baseline_us": {"one_way_p50": round(_pct(zlat, 0.5), 1) if zlat else None,
                                   "one_way_p99": round(_pct(zlat, 0.99), 1) if zlat else None},
@@ -249,6 +251,14 @@ def run(n: int, rate_hz: float, duration_s: float, port_offset: int = 5000, log=
         if len(rates) < n or problems:
             log(f"warning: statuses of {len(rates)}/{n} agents; problems: {problems}")
         return res
+
+
+def _by_parents(sc, agents: dict[str, int], cpu: dict[int, float]) -> dict[str, float]:
+    """Mean CPU % of the agents with k parents, by k (a string: a JSON key); the leader has none."""
+    groups: dict[int, list[float]] = {}
+    for name, pid in agents.items():
+        groups.setdefault(len(sc.parents(int(name.split("-")[1]))), []).append(cpu[pid])
+    return {str(k): round(statistics.mean(v), 2) for k, v in sorted(groups.items())}
 
 
 def _sleep_until(fleet, t: float) -> None:

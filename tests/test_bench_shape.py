@@ -46,7 +46,9 @@ def test_scale_shape(n, topology, sims_per_process, pin):
     assert r["topology"] == topology and (r["router_cpu_percent"] is None) == (topology == "mesh")
     assert set(r["achieved_rate_hz"]) == {"min", "p50"} and set(r["state_age_ms"]) == {"p50", "p99", "max"}
     assert set(r["e2e_latency_ms"]) == {"p50", "p99"}
-    assert set(r["cpu_percent"]) == {"agent_mean", "sim_mean", "total"}
+    assert set(r["cpu_percent"]) == {"agent_mean", "sim_mean", "total", "agent_by_parents"}
+    by_parents = r["cpu_percent"]["agent_by_parents"]  # the leader has no parent, vehicle 2 follows it
+    assert set(by_parents) == {"0", "1"} and all(v > 0 for v in by_parents.values())
     assert set(r["rss_mb"]) == {"agent_max", "sim_max"}
     assert set(r["zenoh_baseline_us"]) == {"one_way_p50", "one_way_p99"}
     assert r["vehicles"] == n and r["achieved_rate_hz"]["min"] > 0

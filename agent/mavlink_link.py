@@ -14,6 +14,8 @@ Protocol, as an onboard computer talks to PX4 (see /work/shared/notes/PX4-MAVLIN
 - SET_MESSAGE_INTERVAL for LOCAL_POSITION_NED and ATTITUDE_QUATERNION at >= 50 Hz once it is seen.
 - Commands (COMMAND_LONG) never block: `command()` records them, `poll()` retransmits every 0.5 s (run
   clock) up to 5 times until a COMMAND_ACK; results land in `results[cmd] = (result, t)` (-1 = timeout).
+  A mode change (DO_SET_MODE, NAV_TAKEOFF, NAV_LAND, NAV_RETURN_TO_LAUNCH) supersedes the others still
+  unanswered (-2): a retransmitted Hold must not land after a newer Land and undo it.
 - Setpoints: SET_ATTITUDE_TARGET (q body FRD -> NED, normalised thrust, body rates ignored) or
   SET_POSITION_TARGET_LOCAL_NED acceleration only (type_mask 0xC3F, NED, without gravity). A non-finite
   or out-of-range setpoint is refused (returns False, counted in `refused`) and never sent.
@@ -47,6 +49,11 @@ LANDED_UNDEFINED, LANDED_ON_GROUND, LANDED_IN_AIR, LANDED_TAKEOFF, LANDED_LANDIN
 ACK_TIMEOUT_S = 0.5
 ACK_TRIES = 5
 TIMEOUT = -1  # our result code: no COMMAND_ACK after ACK_TRIES
+SUPERSEDED = -2  # our result code: a newer mode change was asked before this one was answered
+# Commands that each set the flight mode: the newest one is what the agent wants. An older one still being
+# retransmitted (its ack late on a loaded link) would reach the autopilot after the newer one and win.
+MODE_COMMANDS = frozenset({mav.MAV_CMD_DO_SET_MODE, mav.MAV_CMD_NAV_TAKEOFF, mav.MAV_CMD_NAV_LAND,
+                           mav.MAV_CMD_NAV_RETURN_TO_LAUNCH})
 ACCEL_LIMIT_MPS2 = 50.0  # refuse acceleration setpoints beyond this (a bug, not a command)
 ATT_MASK_IGNORE_RATES = 1 | 2 | 4
 ACCEL_ONLY_MASK = 0xC3F
@@ -328,6 +335,11 @@ class MavlinkLink:
         now = self.clock.now() if now is None else now
         params = tuple(float(x) for x in params) + (0.0,) * (7 - len(params))
         self.results.pop(cmd, None)
+        if cmd in MODE_COMMANDS:
+            for other in MODE_COMMANDS.intersection(self._pending):
+                if other != cmd:
+                    del self._pending[other]
+                    self.results[other] = (SUPERSEDED, now)
         self._pending[cmd] = [params, now, now, 1]
         self._send_command(cmd, params)
 
@@ -335,7 +347,7 @@ class MavlinkLink:
         return cmd in self._pending
 
     def result(self, cmd: int) -> int | None:
-        """MAV_RESULT of the last `cmd` (TIMEOUT = -1), None while waiting or never sent."""
+        """MAV_RESULT of the last `cmd` (TIMEOUT = -1, SUPERSEDED = -2), None while waiting or never sent."""
         r = self.results.get(cmd)
         return None if r is None else r[0]
 

@@ -108,6 +108,68 @@ def test_command_retries_then_times_out():
     assert link.result(mav.MAV_CMD_COMPONENT_ARM_DISARM) == -1
 
 
+def _command_longs(b, parser) -> list:
+    return [m for chunk in b.recv() for m in parser.parse_buffer(chunk) or () if m.get_type() == "COMMAND_LONG"]
+
+
+def test_a_newer_mode_change_stops_the_retransmission_of_an_older_one():
+    clock = ManualClock(0.0)
+    a, b = memory_pair()
+    link = MavlinkLink(a, clock, sysid=1)
+    parser = mav.MAVLink(None)
+    link.set_mode(AUTO_LOITER, 0.0)
+    link.arm(0.1)  # not a mode change: it keeps its own retransmissions
+    link.land(0.3)
+    sent = _command_longs(b, parser)
+    for i in range(1, 12):
+        link.poll(0.3 * i)
+        sent += _command_longs(b, parser)
+    by_cmd = {c: [m.confirmation for m in sent if m.command == c] for c in {m.command for m in sent}}
+    assert by_cmd[mav.MAV_CMD_DO_SET_MODE] == [0]  # sent once, before the land; never again
+    assert by_cmd[mav.MAV_CMD_NAV_LAND] == [0, 1, 2, 3, 4]
+    assert by_cmd[mav.MAV_CMD_COMPONENT_ARM_DISARM] == [0, 1, 2, 3, 4]
+    assert link.result(mav.MAV_CMD_DO_SET_MODE) == -2 and link.result(mav.MAV_CMD_NAV_LAND) == -1
+
+
+def test_a_land_asked_while_the_autopilot_stalls_is_not_undone_by_an_older_hold():
+    """The fifth pass's saturated 32-vehicle launch: an agent asked Hold (its parents lost), then Land (the
+    operator); the sim, starved, read them late, and the Hold's retransmissions, queued behind the Land, put the
+    vehicle back in Hold, where it stayed. Against the real simulator in lockstep: it stalls 1.2 s while the
+    agent asks Hold, then Land 0.3 s later; once it runs again the vehicle must land."""
+    from agent.clock import ManualClock as Clock
+    from sim.autopilot import SimAutopilot
+    from sim.config import SimConfig
+    from sim.transport import MemoryTransport
+
+    clock = Clock(1000.0)
+    sim_end, agent_end = MemoryTransport.pair()
+    ap = SimAutopilot(SimConfig(vehicle_id=1), sim_end, clock)
+    link = MavlinkLink(agent_end, clock, sysid=1)
+
+    def run(seconds: float, sim: bool = True, until=None) -> None:
+        end = clock.now() + seconds
+        while clock.now() < end - 1e-9 and not (until is not None and until()):
+            clock.set(clock.now() + 0.01)
+            if sim:
+                ap.advance(clock.now())
+            link.poll(clock.now())
+
+    run(2.0, until=lambda: link.telemetry_ok(clock.now()))
+    link.arm()
+    link.takeoff(2.0)
+    run(10.0, until=lambda: link.mode == AUTO_LOITER and link.landed_state == 2 and not link.pending(
+        mav.MAV_CMD_NAV_TAKEOFF))
+    assert ap.mode_name == "Hold" and ap.truth.position_m[2] > 1.5
+    link.set_mode(AUTO_LOITER)
+    run(0.3, sim=False)
+    link.land()
+    run(0.9, sim=False)  # the sim is stalled: both wait in its transport, with what the link retransmits
+    run(1.0)
+    assert ap.mode_name == "Land"
+    run(15.0, until=lambda: ap.commander.landed)
+    assert ap.commander.landed and ap.mode_name == "Land"
+
+
 def test_frames_match_px4_reference():
     # PX4-MAVLINK.md: roll 10, pitch -5, yaw 90 deg (FRD/NED) -> q = [0.70106, 0.09230, 0.03084, 0.70643].
     # The same attitude in FLU/ENU: roll 10, pitch +5 (pitch changes sign), yaw 90 - 90 = 0.

@@ -99,7 +99,6 @@ class SimAutopilot:
         self.rejected_setpoints = 0
         self.handler_errors = 0
         self.last_reject_reason = ""
-        self.received_t_s = self.t0_s  # run time the input being handled is stamped with (advance() sets it)
 
     # ------------------------------------------------------------------------------ public API
     @property
@@ -107,19 +106,12 @@ class SimAutopilot:
         """Physics time (run clock seconds)."""
         return self.t0_s + self.step_index * self.dt
 
-    def advance(self, t_s: float, receive: bool = True, received_t_s: float | None = None) -> None:
+    def advance(self, t_s: float, receive: bool = True) -> None:
         """Handle pending MAVLink input, then simulate up to run time t_s; what that sent leaves as one datagram
         per link (as PX4 sends one loop iteration's messages on a network link).
 
         receive=False skips reading the transports: for a caller that knows nothing is pending (the
-        real-time loop after select() timed out; what arrives meanwhile wakes the next select at once).
-
-        received_t_s: the run time the input read now is stamped with (a setpoint's age for the offboard-loss
-        check). The real-time loop passes its clock's now, as PX4's MAVLink receiver stamps a setpoint when it
-        reads it: after a stall of the process, physics lags the clock, and a setpoint stamped with physics time
-        would look older than COM_OF_LOSS_T once the catch-up passes it, though the stream never stopped.
-        Default: physics time (lockstep, where the input was sent at exactly that instant)."""
-        self.received_t_s = self.t_s if received_t_s is None else max(received_t_s, self.t_s)
+        real-time loop after select() timed out; what arrives meanwhile wakes the next select at once)."""
         try:
             self._advance(t_s, receive)
         finally:
@@ -161,6 +153,20 @@ class SimAutopilot:
                                   min(last, (k // n_pos + 1) * n_pos), n_att, dt)
             self.rsp = (r0, r1, r2)
         self.step_index = k
+
+    def input_time(self, link) -> float:
+        """Run time a message being handled on `link` arrived: the kernel's receive stamp of its datagram when
+        the transport has one, else physics time (lockstep, where the input was sent at exactly that instant).
+
+        PX4's MAVLink receiver stamps a setpoint as it arrives and is never starved; this process can be, and
+        then reads a backlog late. Stamped with the read time, a backlog's newest setpoint would be flown for the
+        whole catch-up although the client had stopped at its start; stamped with physics time, a client that
+        never stopped would trip the offboard-loss failsafe during the catch-up. The arrival is what both need."""
+        arrival = link.arrival_wall_s
+        at_wall = getattr(self.clock, "at_wall", None)
+        if arrival is None or at_wall is None:
+            return self.t_s
+        return at_wall(arrival)
 
     @property
     def truth(self) -> Truth:

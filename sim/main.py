@@ -141,7 +141,7 @@ def run_many(aps: list[SimAutopilot], clock, until_s: float | None = None) -> No
         now = clock.now()
         wake = None
         for ap in aps:
-            ap.advance(now, received_t_s=now)
+            ap.advance(now)
             # The outer tick at step k runs when physics steps out of k: a step index on a tick boundary is a tick
             # still to run, so wake one physics step after the next boundary (not a period after: late telemetry).
             k, n_pos = ap.step_index, ap.n_pos

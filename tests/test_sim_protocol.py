@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import math
+import time
 
 import pytest
 from pymavlink.dialects.v20 import common as mavlink
@@ -257,48 +258,98 @@ def test_yaw_rate_with_local_setpoints_turns_the_heading():
     assert turned == pytest.approx(60.0, abs=6.0)
 
 
-class _StallingClock:
-    """A run clock for sim.main.run_many that never sleeps: each wait moves time on to the wake-up asked for,
-    once jumping `stall_s` further (the process starved of CPU). The offboard client sends a setpoint every
-    20 ms of run time meanwhile, so the stalled stretch's setpoints queue in the transport, as in a socket."""
 
-    def __init__(self, t_s: float, client, stall_at_s: float, stall_s: float):
-        self.t, self.client, self.stall_at_s, self.stall_s = t_s, client, stall_at_s, stall_s
-        self.next_sp_t = t_s
-
-    def now(self) -> float:
-        return self.t
-
-    def wall_until(self, t_s: float) -> float:
-        if self.stall_at_s is not None and t_s >= self.stall_at_s:
-            t_s, self.stall_at_s = t_s + self.stall_s, None
-        while self.next_sp_t <= t_s:
-            self.client.attitude(level_q(), HOVER)
-            self.next_sp_t += 0.02
-        self.t = max(self.t, t_s)
-        return 0.0
+SPEED = 2.0  # run seconds per wall second in the stall tests: COM_OF_LOSS_T = 0.5 s of wall time
 
 
-def test_a_stalled_real_time_sim_keeps_offboard_when_the_setpoints_kept_coming():
-    """A sim process starved for 2 s (twice COM_OF_LOSS_T) reads the setpoints that queued meanwhile and catches
-    physics up: PX4 stamps a setpoint when its receiver reads it, so the stream never looked stale. Stamped with
-    the lagging physics time instead, the catch-up passes the newest setpoint's stamp by more than 1 s and the
-    failsafe fires (Hold) although the client never stopped."""
-    from sim.main import run_many
+class _RealTimeRig:
+    """A sim on real UDP sockets and a scaled wall clock, driven by sim.main.run_many in bursts from the test's
+    thread, with a client that streams hover setpoints; `stall` stops running the sim for a while, the client
+    streaming from its own thread meanwhile (the kernel queues and stamps its datagrams)."""
 
-    h = Harness(SimConfig(vehicle_id=1))
-    _offboard_hover(h)
-    t = h.t
-    clock = _StallingClock(t, h.client, stall_at_s=t + 0.5, stall_s=2.0)
-    h.ap.clock = clock
-    run_many([h.ap], clock, until_s=t + 4.0)
-    h.client.poll()
-    assert clock.now() >= t + 4.0
-    assert not h.ap.commander.failsafe
-    assert h.ap.mode_name == "Offboard"
-    # It flew the stream as a twin without the stall did (the same setpoint throughout): within a centimetre.
-    twin = Harness(SimConfig(vehicle_id=1))
-    _offboard_hover(twin)
-    twin.run(4.0, 0.02, lambda hh: hh.client.attitude(level_q(), HOVER))
-    assert not h.ap.truth.landed
-    assert h.ap.truth.position_m[2] == pytest.approx(twin.ap.truth.position_m[2], abs=0.01)
+    def __init__(self):
+        from sim.autopilot import SimAutopilot
+        from sim.clock import ScaledWallClock
+        from sim.testing import Client, free_udp_port
+        from sim.transport import UdpTransport
+
+        sport, cport = free_udp_port(), free_udp_port()
+        self.clock = ScaledWallClock(SPEED)
+        self.sim_t = UdpTransport(("127.0.0.1", sport), ("127.0.0.1", cport))
+        self.cli_t = UdpTransport(("127.0.0.1", cport), ("127.0.0.1", sport))
+        self.ap = SimAutopilot(SimConfig(vehicle_id=1), self.sim_t, self.clock)
+        self.client = Client(self.cli_t, 1)
+
+    def run(self, seconds: float, stream: bool = True) -> None:
+        from sim.main import run_many
+
+        end = self.clock.now() + seconds
+        while self.clock.now() < end:
+            if stream:
+                self.client.attitude(level_q(), HOVER)
+            run_many([self.ap], self.clock, until_s=min(end, self.clock.now() + 0.02))
+            self.client.poll()
+
+    def stall(self, seconds: float, stream_for_s: float) -> float:
+        """The sim does not run for `seconds`; the client streams for the first `stream_for_s` of them. Returns
+        the run time of the last setpoint sent."""
+        import threading
+
+        stop_t = self.clock.now() + stream_for_s
+        last = [self.clock.now()]
+
+        def stream():
+            while self.clock.now() < stop_t:
+                self.client.attitude(level_q(), HOVER)
+                last[0] = self.clock.now()
+                time.sleep(0.02 / SPEED)
+
+        th = threading.Thread(target=stream)
+        th.start()
+        time.sleep(seconds / SPEED)
+        th.join()
+        return last[0]
+
+    def offboard_hover(self) -> None:
+        self.client.command(ARM, 1)
+        self.client.command(mavlink.MAV_CMD_NAV_TAKEOFF, *([math.nan] * 7))
+        self.run(4.0, stream=False)
+        self.client.attitude(level_q(), HOVER)
+        self.client.command(SET_MODE, 1, 6, 0)
+        self.run(1.0)
+        assert self.ap.mode_name == "Offboard" and self.ap.truth.position_m[2] > 0.5
+
+    def close(self) -> None:
+        self.sim_t.close()
+        self.cli_t.close()
+
+
+@pytest.fixture
+def rig():
+    r = _RealTimeRig()
+    yield r
+    r.close()
+
+
+def test_a_starved_sim_keeps_offboard_when_the_setpoints_kept_coming(rig):
+    """The sim process starved for 2 s (twice COM_OF_LOSS_T) while its client kept streaming: it reads the
+    backlog late and catches physics up. The kernel stamped each datagram as it came (PX4's receiver is never
+    starved), so the stream never looks stale. Stamped with the lagging physics time instead, the catch-up
+    passes the newest setpoint's stamp by more than 1 s and the failsafe fires (Hold)."""
+    rig.offboard_hover()
+    rig.stall(2.0, stream_for_s=2.0)
+    rig.run(1.0)
+    assert not rig.ap.commander.failsafe
+    assert rig.ap.mode_name == "Offboard"
+    assert abs(rig.ap.truth.velocity_m_s[2]) < 0.5  # still hovering, not dropped
+
+
+def test_a_starved_sim_fails_safe_when_its_client_stopped_during_the_stall(rig):
+    """The same stall, the client silent after its first 0.2 s (our agent stops streaming once telemetry is
+    0.2 s old). The failsafe must fire once the catch-up passes the last setpoint's arrival + COM_OF_LOSS_T:
+    a setpoint stamped when it is read, at the end of the stall, would be flown open loop for the whole of it."""
+    rig.offboard_hover()
+    rig.stall(2.0, stream_for_s=0.2)
+    rig.run(0.3, stream=False)
+    assert rig.ap.commander.failsafe
+    assert rig.ap.mode_name == "Hold"

@@ -154,20 +154,6 @@ class SimAutopilot:
             self.rsp = (r0, r1, r2)
         self.step_index = k
 
-    def input_time(self, link) -> float:
-        """Run time a message being handled on `link` arrived: the kernel's receive stamp of its datagram when
-        the transport has one, else physics time (lockstep, where the input was sent at exactly that instant).
-
-        PX4's MAVLink receiver stamps a setpoint as it arrives and is never starved; this process can be, and
-        then reads a backlog late. Stamped with the read time, a backlog's newest setpoint would be flown for the
-        whole catch-up although the client had stopped at its start; stamped with physics time, a client that
-        never stopped would trip the offboard-loss failsafe during the catch-up. The arrival is what both need."""
-        arrival = link.arrival_wall_s
-        at_wall = getattr(self.clock, "at_wall", None)
-        if arrival is None or at_wall is None:
-            return self.t_s
-        return at_wall(arrival)
-
     @property
     def truth(self) -> Truth:
         p = self.plant

@@ -34,10 +34,6 @@ class ScaledWallClock:
         """Wall-clock seconds until run time t_s (negative when already past)."""
         return (t_s - self.now()) / self.speed
 
-    def at_wall(self, wall_s: float) -> float:
-        """The run time it was at wall time wall_s (time.time() seconds)."""
-        return self.epoch_s + self.speed * (wall_s - self.epoch_s)
-
 
 class ManualClock:
     """A clock that only moves when told to: tests and lockstep drivers."""

@@ -171,33 +171,30 @@ class Handlers:
 
     def set_attitude_target(self, link, msg) -> None:
         self._attitude_target(msg.target_system, msg.target_component, msg.type_mask, msg.q,
-                              (msg.body_roll_rate, msg.body_pitch_rate, msg.body_yaw_rate), msg.thrust,
-                              self.ap.input_time(link))
+                              (msg.body_roll_rate, msg.body_pitch_rate, msg.body_yaw_rate), msg.thrust)
 
     def set_position_target_local_ned(self, link, msg) -> None:
         self._position_target(msg.target_system, msg.target_component, msg.coordinate_frame, msg.type_mask,
                               (msg.x, msg.y, msg.z), (msg.vx, msg.vy, msg.vz), (msg.afx, msg.afy, msg.afz), msg.yaw,
-                              msg.yaw_rate, self.ap.input_time(link))
+                              msg.yaw_rate)
 
     # The setpoint stream as field values in wire order (Link.receive_into's `values_handlers`): the same
     # handlers on the same values as the message objects' (q a list, as pymavlink gives it), and the same
     # error accounting as `handle`.
     def attitude_target_values(self, link, v) -> None:
         try:
-            self._attitude_target(v[9], v[10], v[11], [v[1], v[2], v[3], v[4]], (v[5], v[6], v[7]), v[8],
-                                  self.ap.input_time(link))
+            self._attitude_target(v[9], v[10], v[11], [v[1], v[2], v[3], v[4]], (v[5], v[6], v[7]), v[8])
         except _HANDLER_ERRORS as exc:
             self._error("SET_ATTITUDE_TARGET", exc)
 
     def position_target_values(self, link, v) -> None:
         try:
             self._position_target(v[13], v[14], v[15], v[12], (v[1], v[2], v[3]), (v[4], v[5], v[6]),
-                                  (v[7], v[8], v[9]), v[10], v[11], self.ap.input_time(link))
+                                  (v[7], v[8], v[9]), v[10], v[11])
         except _HANDLER_ERRORS as exc:
             self._error("SET_POSITION_TARGET_LOCAL_NED", exc)
 
-    def _attitude_target(self, target_system, target_component, type_mask, q, rates, thrust, t_s: float) -> None:
-        """t_s: run time the setpoint arrived (SimAutopilot.input_time), what the offboard-loss timer runs from."""
+    def _attitude_target(self, target_system, target_component, type_mask, q, rates, thrust) -> None:
         if target_system not in (0, self.sysid) or target_component not in (0, 1):  # _for_us
             return
         try:
@@ -205,10 +202,10 @@ class Handlers:
         except SetpointRejected as exc:
             self._reject(exc)
             return
-        self.ap.commander.setpoint(sp, t_s)
+        self.ap.commander.setpoint(sp, self.ap.t_s)
 
     def _position_target(self, target_system, target_component, frame, type_mask, pos, vel, acc, yaw,
-                         yaw_rate, t_s: float) -> None:
+                         yaw_rate) -> None:
         if target_system not in (0, self.sysid) or target_component not in (0, 1):  # _for_us
             return
         try:
@@ -218,7 +215,7 @@ class Handlers:
             return
         if sp.frame == FRAME_BODY_NED:
             sp = self._body_to_local(sp)
-        self.ap.commander.setpoint(sp, t_s)
+        self.ap.commander.setpoint(sp, self.ap.t_s)
 
     def _body_to_local(self, sp: LocalSetpoint) -> LocalSetpoint:
         """BODY_NED: x forward, y right, z down at the current heading; positions relative to now."""

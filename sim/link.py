@@ -141,10 +141,6 @@ class Link:
         self.sent = 0
         self.received = 0
         self.bad = 0
-        # Wall time the datagram of the message being handled arrived (receive_into sets it before each handler),
-        # None when the transport does not know (in memory: lockstep, tests).
-        self.arrival_wall_s: float | None = None
-        self._arrivals: list[float | None] = []
         self.fast_receive = _MCRF4XX is not None  # False: every datagram through pymavlink's parser (tests)
         # PX4 on a network link collects the messages of one loop iteration in one buffer and sends it as one
         # datagram (Mavlink::send_bytes / send_finish); so does this link when `batch` is on: frames queue
@@ -206,14 +202,11 @@ class Link:
         `values_handlers` has a handler for goes to `values_handlers[msg_id](self, values)` (its field values in
         wire order) with no pymavlink message object built (~2 us of the setpoint stream's per-message cost).
         Every message is received before the first is handled, as with `receive`."""
-        out = self._receive(values_handlers)
-        for (fn, m), arrival in zip(out, self._arrivals, strict=True):
-            self.arrival_wall_s = arrival
+        for fn, m in self._receive(values_handlers):
             if fn is None:
                 handle(self, m)
             else:
                 fn(self, m)
-        self.arrival_wall_s = None
 
     def _receive(self, values_handlers) -> list:
         """(None, message) or (values handler, field values) per message pending, in order."""
@@ -222,42 +215,30 @@ class Link:
         # The fast path only when pymavlink would accept what it accepts: no signing key (unsigned frames
         # may then be refused), no parser callback to call.
         fast = self.fast_receive and mav.signing.secret_key is None and mav.callback is None
-        datagrams = self.transport.recv()
-        stamps = getattr(self.transport, "arrivals_wall_s", None)
-        if stamps is None or len(stamps) != len(datagrams):
-            stamps = [None] * len(datagrams)
-        arrivals = self._arrivals = []
-        for data, arrival in zip(datagrams, stamps, strict=True):
-            n_before = len(out)
-            self._receive_one(data, fast, values_handlers, out)
-            arrivals += [arrival] * (len(out) - n_before)
+        for data in self.transport.recv():
+            if fast and len(mav.buf) == mav.buf_index:  # nothing of an earlier datagram pending in pymavlink
+                r = _fast_values(data)
+                if r is not None:
+                    msg_id, crc, t = r
+                    fn = values_handlers.get(msg_id) if values_handlers else None
+                    if fn is None:
+                        out.append((None, _message(mav, data, msg_id, crc, t)))
+                    else:
+                        _count_fast(mav, len(data))
+                        out.append((fn, t))
+                    continue
+            try:
+                msgs = mav.parse_buffer(data) or []
+            except mavlink.MAVError:
+                self.bad += 1
+                continue
+            for m in msgs:
+                if m.get_type() == "BAD_DATA":
+                    self.bad += 1
+                else:
+                    out.append((None, m))
         self.received += len(out)
         return out
-
-    def _receive_one(self, data: bytes, fast: bool, values_handlers, out: list) -> None:
-        """Append what one datagram holds to `out`, as `_receive` describes."""
-        mav = self.mav
-        if fast and len(mav.buf) == mav.buf_index:  # nothing of an earlier datagram pending in pymavlink
-            r = _fast_values(data)
-            if r is not None:
-                msg_id, crc, t = r
-                fn = values_handlers.get(msg_id) if values_handlers else None
-                if fn is None:
-                    out.append((None, _message(mav, data, msg_id, crc, t)))
-                else:
-                    _count_fast(mav, len(data))
-                    out.append((fn, t))
-                return
-        try:
-            msgs = mav.parse_buffer(data) or []
-        except mavlink.MAVError:
-            self.bad += 1
-            return
-        for m in msgs:
-            if m.get_type() == "BAD_DATA":
-                self.bad += 1
-            else:
-                out.append((None, m))
 
     def set_interval(self, msg_id: int, interval_us: float) -> bool:
         """MAV_CMD_SET_MESSAGE_INTERVAL semantics: 0 = default rate, -1 = off, > 0 = period in us."""

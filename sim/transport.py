@@ -1,19 +1,12 @@
 """Transports for a Link: a UDP socket (the process) and an in-memory pipe (tests, lockstep mode).
 
-Duck type: `send(data: bytes) -> None`, `recv() -> list[bytes]` (non-blocking, all pending datagrams); a
-transport that knows when each datagram arrived also keeps `arrivals_wall_s`, aligned with recv()'s last list.
+Duck type: `send(data: bytes) -> None`, `recv() -> list[bytes]` (non-blocking, all pending datagrams).
 """
 
 from __future__ import annotations
 
 import socket
-import struct
-import time
 from collections import deque
-
-_TS = struct.Struct("@qq")  # struct timespec: the kernel's receive time of a datagram (SO_TIMESTAMPNS)
-_SO_TIMESTAMPNS = getattr(socket, "SO_TIMESTAMPNS", 35)
-_ANC_SIZE = socket.CMSG_SPACE(_TS.size)
 
 
 def parse_host_port(text: str) -> tuple[str, int]:
@@ -34,16 +27,8 @@ class UdpTransport:
         self.sock.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
         self.sock.bind(bind)
         self.sock.setblocking(False)
-        # The kernel stamps each datagram as it arrives: a process that was starved reads them late, and the
-        # offboard-loss timer must run from when a setpoint came, as PX4's receiver, which is never starved,
-        # would see it (sim.autopilot.SimAutopilot.input_time).
-        try:
-            self.sock.setsockopt(socket.SOL_SOCKET, _SO_TIMESTAMPNS, 1)
-        except OSError:
-            pass  # no kernel stamps: the read time stands in (time.time() below)
         self.remote = remote
         self.send_errors = 0
-        self.arrivals_wall_s: list[float] = []
 
     def fileno(self) -> int:
         return self.sock.fileno()
@@ -56,23 +41,16 @@ class UdpTransport:
             self.send_errors += 1
 
     def recv(self) -> list[bytes]:
-        out, arrivals = [], []
-        self.arrivals_wall_s = arrivals
+        out = []
         while True:
             try:
-                data, anc, _flags, _addr = self.sock.recvmsg(65535, _ANC_SIZE)
+                data, _ = self.sock.recvfrom(65535)
             except (BlockingIOError, InterruptedError):
                 return out
             except OSError:
                 # A previous sendto's ICMP error surfaces here on Linux; skip it.
                 continue
-            t = None
-            for level, kind, cdata in anc:
-                if level == socket.SOL_SOCKET and kind == _SO_TIMESTAMPNS and len(cdata) >= _TS.size:
-                    sec, nsec = _TS.unpack_from(cdata)
-                    t = sec + nsec * 1e-9
             out.append(data)
-            arrivals.append(time.time() if t is None else t)
 
     def close(self) -> None:
         self.sock.close()

@@ -265,7 +265,7 @@ SPEED = 2.0  # run seconds per wall second in the stall tests: COM_OF_LOSS_T = 0
 class _RealTimeRig:
     """A sim on real UDP sockets and a scaled wall clock, driven by sim.main.run_many in bursts from the test's
     thread, with a client that streams hover setpoints; `stall` stops running the sim for a while, the client
-    streaming from its own thread meanwhile (the kernel queues and stamps its datagrams)."""
+    streaming from its own thread meanwhile (the kernel queues its datagrams)."""
 
     def __init__(self):
         from sim.autopilot import SimAutopilot
@@ -331,23 +331,16 @@ def rig():
     r.close()
 
 
-def test_a_starved_sim_keeps_offboard_when_the_setpoints_kept_coming(rig):
-    """The sim process starved for 2 s (twice COM_OF_LOSS_T) while its client kept streaming: it reads the
-    backlog late and catches physics up. The kernel stamped each datagram as it came (PX4's receiver is never
-    starved), so the stream never looks stale. Stamped with the lagging physics time instead, the catch-up
-    passes the newest setpoint's stamp by more than 1 s and the failsafe fires (Hold)."""
-    rig.offboard_hover()
-    rig.stall(2.0, stream_for_s=2.0)
-    rig.run(1.0)
-    assert not rig.ap.commander.failsafe
-    assert rig.ap.mode_name == "Offboard"
-    assert abs(rig.ap.truth.velocity_m_s[2]) < 0.5  # still hovering, not dropped
-
-
 def test_a_starved_sim_fails_safe_when_its_client_stopped_during_the_stall(rig):
-    """The same stall, the client silent after its first 0.2 s (our agent stops streaming once telemetry is
-    0.2 s old). The failsafe must fire once the catch-up passes the last setpoint's arrival + COM_OF_LOSS_T:
-    a setpoint stamped when it is read, at the end of the stall, would be flown open loop for the whole of it."""
+    """The sim process starved for 2 s (twice COM_OF_LOSS_T), its client silent after the stall's first 0.2 s
+    (our agent stops streaming once its telemetry is 0.2 s old). Catching physics up, the sim must fail safe into
+    Hold rather than fly the backlog's newest setpoint open loop through the whole catch-up.
+
+    The sim stamps a setpoint with its physics time when it reads it (docs/PERFORMANCE.md, fifth pass). Stamped
+    with its read time instead (at the stall's end), the failsafe does not fire here, and in saturated
+    32-vehicle launches 10-23 vehicles climbed 2-26 m above their slots (0 with physics time). The price: a
+    client that kept streaming through the stall also trips the failsafe during the catch-up; faithful to PX4
+    would be each setpoint applied at its arrival time within the catch-up (not done)."""
     rig.offboard_hover()
     rig.stall(2.0, stream_for_s=0.2)
     rig.run(0.3, stream=False)

@@ -339,8 +339,9 @@ def test_a_starved_sim_fails_safe_when_its_client_stopped_during_the_stall(rig):
     The sim stamps a setpoint with its physics time when it reads it (docs/PERFORMANCE.md, fifth pass). Stamped
     with its read time instead (at the stall's end), the failsafe does not fire here, and in saturated
     32-vehicle launches 10-23 vehicles climbed 2-26 m above their slots (0 with physics time). The price: a
-    client that kept streaming through the stall also trips the failsafe during the catch-up; faithful to PX4
-    would be each setpoint applied at its arrival time within the catch-up (not done)."""
+    client that kept streaming through the stall also trips the failsafe during the catch-up. Each setpoint
+    replayed at its kernel arrival time within the catch-up, faithful to PX4, still let 4 of 32 vehicles climb in
+    one launch of two (not committed)."""
     rig.offboard_hover()
     rig.stall(2.0, stream_for_s=0.2)
     rig.run(0.3, stream=False)

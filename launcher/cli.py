@@ -37,10 +37,6 @@ def cmd_plot(args) -> int:
 def cmd_launch(args) -> int:
     from launcher.launch import LaunchOptions, run_launch
 
-    if args.workers < 1:
-        return _fail(f"--workers must be >= 1, got {args.workers}")
-    if args.workers != 1 and not args.inproc:
-        return _fail("--workers splits the lockstep run (--inproc) over processes; add --inproc")
     kw = dict(scenario=args.scenario, out=args.out, speed=args.speed, inproc=args.inproc, overrides=tuple(args.set),
               force=args.force, overwrite=args.overwrite, port_offset=args.port_offset, quiet=args.quiet,
               secure=args.secure, router=args.router, workers=args.workers,

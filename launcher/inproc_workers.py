@@ -46,6 +46,7 @@ from agent.loop import Agent
 from agent.scenario import Scenario
 from launcher.inproc import T0_S, LockstepIO, add_vehicle
 from launcher.sequence import RunAborted
+from launcher.supervise import set_parent_death_signal
 from sim import kernel
 from sim.autopilot import SimAutopilot
 
@@ -145,19 +146,9 @@ def _first_non_finite(agents) -> int | None:
     return None
 
 
-def _die_with_parent() -> None:
-    """Linux: SIGKILL this worker when the coordinator dies, even by SIGKILL (pipe EOF covers the rest)."""
-    try:
-        import ctypes
-
-        ctypes.CDLL(None, use_errno=True).prctl(1, signal.SIGKILL)  # PR_SET_PDEATHSIG
-    except Exception:  # not Linux: pipe EOF only
-        pass
-
-
 def _worker_main(conn, others, sc, scenario_file, vids, t0, compiled, ppid) -> None:
     signal.signal(signal.SIGINT, signal.SIG_IGN)
-    _die_with_parent()
+    set_parent_death_signal(signal.SIGKILL)  # when the coordinator dies, even by SIGKILL (pipe EOF covers the rest)
     if os.getppid() != ppid:  # the coordinator died before PDEATHSIG was set
         return
     for c in others:  # inherited ends of the coordinator: close them so that EOF means what it says

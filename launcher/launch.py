@@ -68,10 +68,13 @@ class LaunchError(RuntimeError):
     """Refused before anything started (exit 2)."""
 
 
-def prepare(opts: LaunchOptions) -> tuple[Scenario, Path]:
-    """Validate, check convergence, create DIR and write DIR/scenario.toml. Nothing is started or overwritten
-    when this fails."""
-    raw = load_raw(opts.scenario, opts.overrides)
+def _check_options(opts: LaunchOptions) -> None:
+    """The options that cannot go together or are out of range, refused before anything is read or written (the
+    CLI and bench.scale share them)."""
+    if opts.workers < 1:
+        raise LaunchError(f"--workers must be >= 1, got {opts.workers}")
+    if opts.workers != 1 and not opts.inproc:
+        raise LaunchError("--workers splits the lockstep run (--inproc) over processes; add --inproc")
     if opts.sims_per_process < 1:
         raise LaunchError(f"--sims-per-process must be >= 1, got {opts.sims_per_process}")
     if opts.inproc and opts.sims_per_process != 1:
@@ -79,11 +82,20 @@ def prepare(opts: LaunchOptions) -> tuple[Scenario, Path]:
                           "none")
     if opts.inproc and opts.pin_cpus:
         raise LaunchError("--pin-cpus places the processes of a multi-process run; --inproc has none")
+    if opts.secure and opts.inproc:
+        raise LaunchError("--secure secures the network between processes; it has no meaning with --inproc")
+    if opts.router and opts.secure:
+        raise LaunchError("--router with --secure: a secure run already goes through its fleet router")
+    if opts.router and opts.inproc:
+        raise LaunchError("--router is for the multi-process run; --inproc has no network")
+
+
+def prepare(opts: LaunchOptions) -> tuple[Scenario, Path]:
+    """Validate, check convergence, create DIR and write DIR/scenario.toml. Nothing is started or overwritten
+    when this fails."""
+    _check_options(opts)
+    raw = load_raw(opts.scenario, opts.overrides)
     if opts.router:
-        if opts.secure:
-            raise LaunchError("--router with --secure: a secure run already goes through its fleet router")
-        if opts.inproc:
-            raise LaunchError("--router is for the multi-process run; --inproc has no network")
         # The run folder's scenario.toml then says how this run was wired.
         raw = {**raw, "network": {"mode": "client", "listen": [], "connect": [router_endpoint(opts)],
                                   "multicast": False}}
@@ -299,10 +311,6 @@ def run_launch(opts: LaunchOptions) -> int:
         return 2
     secure_cfgs = None
     if opts.secure:
-        if opts.inproc:
-            print("formation: error: --secure secures the network between processes; it has no meaning with "
-                  "--inproc", file=sys.stderr)
-            return 2
         from launcher import keys, secure
 
         try:

@@ -19,8 +19,17 @@ from pathlib import Path
 PR_SET_PDEATHSIG = 1
 
 
-def _die_with_parent(parent_pid: int, cpus: frozenset[int] | None = None, death_signal: int = signal.SIGTERM,
-                     nice: int | None = None):
+def set_parent_death_signal(sig: int) -> None:
+    """Ask the kernel to send `sig` to this process when its parent dies, even by SIGKILL (Linux
+    PR_SET_PDEATHSIG); elsewhere nothing happens."""
+    try:
+        ctypes.CDLL(None, use_errno=True).prctl(PR_SET_PDEATHSIG, sig, 0, 0, 0)
+    except (OSError, AttributeError):
+        pass
+
+
+def _child_preexec(parent_pid: int, cpus: frozenset[int] | None = None, death_signal: int = signal.SIGTERM,
+                   nice: int | None = None):
     """preexec_fn: ask the kernel to send death_signal to this child when the launcher dies (and close the race);
     with cpus, confine the child to them before it starts (every thread it makes inherits that); with nice, give
     it that priority (see Supervisor.spawn)."""
@@ -30,11 +39,7 @@ def _die_with_parent(parent_pid: int, cpus: frozenset[int] | None = None, death_
             os.sched_setaffinity(0, cpus)
         if nice is not None:
             _set_nice(nice)
-        try:
-            libc = ctypes.CDLL("libc.so.6", use_errno=True)
-            libc.prctl(PR_SET_PDEATHSIG, death_signal, 0, 0, 0)
-        except OSError:
-            pass
+        set_parent_death_signal(death_signal)
         if os.getppid() != parent_pid:  # the launcher died before prctl took effect
             os._exit(1)
 
@@ -96,7 +101,7 @@ class Supervisor:
             popen = subprocess.Popen(
                 argv, stdin=subprocess.DEVNULL, stdout=log, stderr=subprocess.STDOUT,
                 env={**os.environ, **(env or {})}, start_new_session=True,
-                preexec_fn=_die_with_parent(os.getpid(), cpus, death_signal, nice),
+                preexec_fn=_child_preexec(os.getpid(), cpus, death_signal, nice),
             )
         child = Child(name, popen, log_path)
         self.children.append(child)

@@ -93,6 +93,10 @@ def test_arm_takeoff_offboard_land_over_udp(udp_pair):
     assert spin(link, px, clock, lambda: link.landed_state == 1 and not link.armed, timeout_s=5.0)
 
 
+def _command_longs(b, parser) -> list:
+    return [m for chunk in b.recv() for m in parser.parse_buffer(chunk) or () if m.get_type() == "COMMAND_LONG"]
+
+
 def test_command_retries_then_times_out():
     clock = ManualClock(0.0)
     a, b = memory_pair()
@@ -102,14 +106,9 @@ def test_command_retries_then_times_out():
     parser = mav.MAVLink(None)
     for i in range(1, 12):
         link.poll(0.5 * i)
-        for chunk in b.recv():
-            sent += [m for m in parser.parse_buffer(chunk) or () if m.get_type() == "COMMAND_LONG"]
+        sent += _command_longs(b, parser)
     assert [m.confirmation for m in sent] == [0, 1, 2, 3, 4]  # the first send + 4 retransmissions
     assert link.result(mav.MAV_CMD_COMPONENT_ARM_DISARM) == -1
-
-
-def _command_longs(b, parser) -> list:
-    return [m for chunk in b.recv() for m in parser.parse_buffer(chunk) or () if m.get_type() == "COMMAND_LONG"]
 
 
 def test_a_newer_mode_change_stops_the_retransmission_of_an_older_one():
@@ -136,12 +135,11 @@ def test_a_land_asked_while_the_autopilot_stalls_is_not_undone_by_an_older_hold(
     operator); the sim, starved, read them late, and the Hold's retransmissions, queued behind the Land, put the
     vehicle back in Hold, where it stayed. Against the real simulator in lockstep: it stalls 1.2 s while the
     agent asks Hold, then Land 0.3 s later; once it runs again the vehicle must land."""
-    from agent.clock import ManualClock as Clock
     from sim.autopilot import SimAutopilot
     from sim.config import SimConfig
     from sim.transport import MemoryTransport
 
-    clock = Clock(1000.0)
+    clock = ManualClock(1000.0)
     sim_end, agent_end = MemoryTransport.pair()
     ap = SimAutopilot(SimConfig(vehicle_id=1), sim_end, clock)
     link = MavlinkLink(agent_end, clock, sysid=1)

@@ -258,7 +258,6 @@ def test_yaw_rate_with_local_setpoints_turns_the_heading():
     assert turned == pytest.approx(60.0, abs=6.0)
 
 
-
 SPEED = 2.0  # run seconds per wall second in the stall tests: COM_OF_LOSS_T = 0.5 s of wall time
 
 
@@ -290,25 +289,21 @@ class _RealTimeRig:
             run_many([self.ap], self.clock, until_s=min(end, self.clock.now() + 0.02))
             self.client.poll()
 
-    def stall(self, seconds: float, stream_for_s: float) -> float:
-        """The sim does not run for `seconds`; the client streams for the first `stream_for_s` of them. Returns
-        the run time of the last setpoint sent."""
+    def stall(self, seconds: float, stream_for_s: float) -> None:
+        """The sim does not run for `seconds`; the client streams for the first `stream_for_s` of them."""
         import threading
 
         stop_t = self.clock.now() + stream_for_s
-        last = [self.clock.now()]
 
         def stream():
             while self.clock.now() < stop_t:
                 self.client.attitude(level_q(), HOVER)
-                last[0] = self.clock.now()
                 time.sleep(0.02 / SPEED)
 
         th = threading.Thread(target=stream)
         th.start()
         time.sleep(seconds / SPEED)
         th.join()
-        return last[0]
 
     def offboard_hover(self) -> None:
         self.client.command(ARM, 1)

@@ -125,7 +125,8 @@ def test_spawn_gives_a_child_its_threads_and_its_session_group_the_priority_aske
     from launcher.supervise import Supervisor
 
     code = ("import os, threading, time; t = threading.Thread(target=time.sleep, args=(0.2,)); t.start(); "
-            "g = open('/proc/self/autogroup').read().split()[-1] if os.path.exists('/proc/self/autogroup') else '-'; "
+            "g = (open('/proc/self/autogroup').read().split() or ['-'])[-1] if os.path.exists('/proc/self/autogroup') "
+            "else '-'; "
             "print(os.getpriority(os.PRIO_PROCESS, 0), os.getpriority(os.PRIO_PROCESS, t.native_id), g, flush=True); "
             "t.join()")
     sup = Supervisor(tmp_path / "logs")
@@ -133,22 +134,20 @@ def test_spawn_gives_a_child_its_threads_and_its_session_group_the_priority_aske
         low = sup.spawn("low", [sys.executable, "-c", code], nice=7)  # lowering needs no privilege
         plain = sup.spawn("plain", [sys.executable, "-c", code])
         assert low.popen.wait(timeout=10) == 0 and plain.popen.wait(timeout=10) == 0
-        thread_nice, group_nice = os.getpriority(os.PRIO_PROCESS, 0), _autogroup_nice()
-        expect_group = "-" if group_nice is None else "7"
-        assert low.log_path.read_text().split() == ["7", "7", expect_group]
-        # Without nice= a child keeps the launcher's thread priority and a fresh group at 0.
-        assert plain.log_path.read_text().split() == [str(thread_nice), str(thread_nice),
-                                                      "-" if group_nice is None else "0"]
+        thread_nice = os.getpriority(os.PRIO_PROCESS, 0)
+        # Without nice= a child keeps the launcher's thread priority, and its new session a fresh group at 0 where
+        # the kernel puts sessions in autogroups ("-" where it does not: the file is missing or reads empty). The test
+        # process's own group says nothing: CI's runs in the kernel's default group, whose file reads empty.
+        plain_thread, plain_worker, plain_group = plain.log_path.read_text().split()
+        assert [plain_thread, plain_worker] == [str(thread_nice)] * 2 and plain_group in ("0", "-")
+
+        def group(nice: int) -> str:
+            return "-" if plain_group == "-" else str(nice)
+
+        assert low.log_path.read_text().split() == ["7", "7", group(7)]
         if os.geteuid() == 0:  # raising it (the router's -10) needs root
             high = sup.spawn("high", [sys.executable, "-c", code], nice=-10)
             assert high.popen.wait(timeout=10) == 0
-            assert high.log_path.read_text().split() == ["-10", "-10", "-" if group_nice is None else "-10"]
+            assert high.log_path.read_text().split() == ["-10", "-10", group(-10)]
     finally:
         sup.stop()
-
-
-def _autogroup_nice() -> str | None:
-    try:
-        return open("/proc/self/autogroup").read().split()[-1]
-    except OSError:
-        return None

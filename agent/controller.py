@@ -9,7 +9,7 @@ from __future__ import annotations
 
 import math
 from collections.abc import Mapping
-from dataclasses import dataclass
+from typing import NamedTuple
 
 from agent.control import consensus, thrust
 from agent.control.vec import ZERO, Vec3, sub
@@ -17,9 +17,9 @@ from agent.formation import FormationPlan
 from agent.scenario import Scenario
 
 
-@dataclass(frozen=True)
-class Command:
-    """What the controller asks of the autopilot for one control period."""
+class Command(NamedTuple):
+    """What the controller asks of the autopilot for one control period. Immutable; a NamedTuple, not a frozen
+    dataclass, as one is built per tick (a frozen dataclass's __init__ costs ~4x as much)."""
 
     accel: Vec3  # u_i after eq. 17 saturation, world ENU, m/s^2
     accel_raw: Vec3  # u_i before saturation, m/s^2

@@ -70,28 +70,19 @@ def enu_to_ned(v: Vec3) -> Vec3:
 ned_to_enu = enu_to_ned  # the swap is its own inverse
 
 
-def q_mul(a: Quat, b: Quat) -> Quat:
-    aw, ax, ay, az = a
-    bw, bx, by, bz = b
-    return (aw * bw - ax * bx - ay * by - az * bz,
-            aw * bx + ax * bw + ay * bz - az * by,
-            aw * by - ax * bz + ay * bw + az * bx,
-            aw * bz + ax * by - ay * bx + az * bw)
-
-
-def q_conj(q: Quat) -> Quat:
-    return (q[0], -q[1], -q[2], -q[3])
-
-
 def q_enu_flu_to_ned_frd(q: Quat) -> Quat:
-    """Attitude body FLU -> world ENU  to  body FRD -> local NED (w >= 0)."""
-    r = q_mul(q_mul(Q_NED_ENU, q), Q_FLU_FRD)
-    return r if r[0] >= 0.0 else (-r[0], -r[1], -r[2], -r[3])
+    """Attitude body FLU -> world ENU  to  body FRD -> local NED (w >= 0): Q_NED_ENU * q * Q_FLU_FRD.
+
+    Multiplied out (every received attitude and every setpoint goes through it): with s = sqrt(1/2) the
+    product is -s (w + z, x + y, x - y, w - z), and w >= 0 flips the sign. Both factors are 180-degree turns, so
+    conj(Q_NED_ENU) * q * conj(Q_FLU_FRD), the way back, is the same product: one function serves both ways
+    (tests/test_agent_link.py checks it against the quaternion products)."""
+    w, x, y, z = q
+    s = _S if w + z >= 0.0 else -_S
+    return (s * (w + z), s * (x + y), s * (x - y), s * (w - z))
 
 
-def q_ned_frd_to_enu_flu(q: Quat) -> Quat:
-    r = q_mul(q_mul(q_conj(Q_NED_ENU), q), q_conj(Q_FLU_FRD))
-    return r if r[0] >= 0.0 else (-r[0], -r[1], -r[2], -r[3])
+q_ned_frd_to_enu_flu = q_enu_flu_to_ned_frd  # body FRD -> local NED  to  body FLU -> world ENU (w >= 0)
 
 
 def yaw_enu_from_q(q: Quat) -> float:

@@ -8,7 +8,7 @@ Frames: MAVLink local NED (the autopilot's own local frame) and body FRD.
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from typing import NamedTuple
 
 NAN = float("nan")
 
@@ -43,15 +43,16 @@ class SetpointRejected(ValueError):
     """The setpoint is malformed or out of range; the message says which field."""
 
 
-@dataclass(frozen=True)
-class AttitudeSetpoint:
+class AttitudeSetpoint(NamedTuple):
+    """One accepted SET_ATTITUDE_TARGET. The setpoints are NamedTuples, immutable like frozen dataclasses: one is
+    built per received setpoint, and a frozen dataclass's __init__ costs ~4x as much."""
+
     q: tuple[float, float, float, float] | None  # body FRD -> NED, w first, unit; None = rates only
     thrust: float | None  # normalised collective [0, 1]; None = keep the previous one
     body_rates: tuple[float, float, float] | None  # FRD rad/s; None = from the attitude loop
 
 
-@dataclass(frozen=True)
-class LocalSetpoint:
+class LocalSetpoint(NamedTuple):
     frame: int  # FRAME_LOCAL_NED or FRAME_BODY_NED (x, y rotated by the current heading)
     pos: tuple[float, float, float]  # m, NaN = not controlled
     vel: tuple[float, float, float]  # m/s, NaN = not controlled

@@ -7,6 +7,8 @@ import math
 import time
 
 import pytest
+from hypothesis import given
+from hypothesis import strategies as st
 from pymavlink.dialects.v20 import common as mav
 
 from agent.clock import ManualClock, RunClock
@@ -15,6 +17,8 @@ from agent.mavlink_link import (
     AUTO_LAND,
     AUTO_LOITER,
     OFFBOARD,
+    Q_FLU_FRD,
+    Q_NED_ENU,
     MavlinkLink,
     enu_to_ned,
     q_enu_flu_to_ned_frd,
@@ -166,6 +170,26 @@ def test_a_land_asked_while_the_autopilot_stalls_is_not_undone_by_an_older_hold(
     assert ap.mode_name == "Land"
     run(15.0, until=lambda: ap.commander.landed)
     assert ap.commander.landed and ap.mode_name == "Land"
+
+
+def _q_mul(a, b):
+    aw, ax, ay, az = a
+    bw, bx, by, bz = b
+    return (aw * bw - ax * bx - ay * by - az * bz, aw * bx + ax * bw + ay * bz - az * by,
+            aw * by - ax * bz + ay * bw + az * bx, aw * bz + ax * by - ay * bx + az * bw)
+
+
+@given(st.tuples(*[st.floats(-1.0, 1.0)] * 4).filter(lambda q: sum(x * x for x in q) > 1e-3))
+def test_frame_conversions_are_the_quaternion_products(raw):
+    """The multiplied-out conversions equal Q_NED_ENU * q * Q_FLU_FRD and its inverse conj(Q_NED_ENU) * q *
+    conj(Q_FLU_FRD), up to the sign that makes w >= 0."""
+    n = math.sqrt(sum(x * x for x in raw))
+    q = tuple(x / n for x in raw)
+    conj = lambda a: (a[0], -a[1], -a[2], -a[3])  # noqa: E731
+    for got, want in ((q_enu_flu_to_ned_frd(q), _q_mul(_q_mul(Q_NED_ENU, q), Q_FLU_FRD)),
+                      (q_ned_frd_to_enu_flu(q), _q_mul(_q_mul(conj(Q_NED_ENU), q), conj(Q_FLU_FRD)))):
+        sign = 1.0 if sum(g * w for g, w in zip(got, want, strict=True)) >= 0.0 else -1.0  # q and -q: one attitude
+        assert got[0] >= 0.0 and got == pytest.approx(tuple(sign * x for x in want), abs=1e-12)
 
 
 def test_frames_match_px4_reference():

@@ -4,7 +4,6 @@ and the agent's reaction in the lockstep fleet: lost_action hold or land, rejoin
 from __future__ import annotations
 
 import math
-from dataclasses import replace
 
 import pytest
 
@@ -126,7 +125,7 @@ def test_refused_setpoint_falls_back_to_hold(monkeypatch):
 
     def poisoned(*args, **kw):
         c = real(*args, **kw)
-        return replace(c, q=(math.nan, 0.0, 0.0, 0.0))
+        return c._replace(q=(math.nan, 0.0, 0.0, 0.0))
 
     monkeypatch.setattr(a2.controller, "update", poisoned)
     n_before = len(f.px[2].setpoints)

@@ -13,14 +13,14 @@ Only relative quantities enter (the displacement-based approach). The leader use
 from __future__ import annotations
 
 from collections.abc import Iterable
-from dataclasses import dataclass
+from typing import NamedTuple
 
 from agent.control.vec import Vec3
 
 
-@dataclass(frozen=True)
-class ParentTerm:
-    """What follower i knows about one parent j at this instant."""
+class ParentTerm(NamedTuple):
+    """What follower i knows about one parent j at this instant. Immutable; a NamedTuple, not a frozen
+    dataclass, as one is built per parent per tick (a frozen dataclass's __init__ costs ~4x as much)."""
 
     k: float  # edge weight k_ji, 1/s^2
     p: Vec3  # parent position p_j, m

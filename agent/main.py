@@ -16,7 +16,8 @@ import argparse
 import faulthandler
 import signal
 import sys
-import threading
+
+from agent.signals import stop_on_signals
 
 SHUTDOWN_WATCHDOG_S = 5.0  # hand-over + ack wait (<= 0.6 s) + undeclare + session close, with a margin
 
@@ -84,13 +85,7 @@ def main(argv: list[str] | None = None) -> int:
         link = MavlinkLink(transport, clock, sysid=vehicle.id, telemetry_hz=sc.control.rate_hz,
                            **link_frame_options(sc, vehicle.id))
 
-    stop = threading.Event()
-
-    def on_signal(signum, frame) -> None:
-        stop.set()
-
-    signal.signal(signal.SIGINT, on_signal)
-    signal.signal(signal.SIGTERM, on_signal)
+    stopped = stop_on_signals(signal.SIGINT, signal.SIGTERM)
     try:
         try:
             session = zenoh.open(cfg)
@@ -100,12 +95,12 @@ def main(argv: list[str] | None = None) -> int:
             bus = ZenohBus(session, sc.fleet, vehicle.id, [e.parent for e in sc.parents(vehicle.id)], clock)
             agent = Agent(sc, vehicle.id, bus, clock, link, on_exit=args.on_exit)
             try:
-                agent.run(stop.is_set)
+                agent.run(stopped)
             finally:
-                # From here the process must end, whatever a library does in its close: once in CI (under
-                # the full suite, the launcher SIGKILLed) an agent stayed in a futex wait for more than 10 s
-                # after SIGTERM. faulthandler's watchdog is a C thread: it needs no GIL to print every
-                # thread's stack to stderr (the run folder's agent log) and _exit(1).
+                # From here the process must end, whatever a library does in its close. (An agent once stayed
+                # in a futex wait after SIGTERM; that was its signal handler, deadlocked before this point, and
+                # agent/signals.py fixed it.) faulthandler's watchdog is a C thread: it needs no GIL to print
+                # every thread's stack to stderr (the run folder's agent log) and _exit(1).
                 faulthandler.dump_traceback_later(SHUTDOWN_WATCHDOG_S, exit=True)
                 agent.shutdown()
                 bus.close()

@@ -17,17 +17,11 @@ import argparse
 import json
 import signal
 import sys
-import threading
 import time
 
 import msgpack
 
-
-def _stopper() -> threading.Event:
-    stop = threading.Event()
-    for sig in (signal.SIGINT, signal.SIGTERM):
-        signal.signal(sig, lambda s, f: stop.set())
-    return stop
+from agent.signals import stop_on_signals
 
 
 def _session(connect: str | None = None):
@@ -43,7 +37,7 @@ def _session(connect: str | None = None):
 
 
 def sub(key: str, out: str, connect: str | None = None) -> int:
-    stop = _stopper()
+    stopped = stop_on_signals(signal.SIGINT, signal.SIGTERM)
     rows: list[tuple[float, float]] = []
     zenoh, s = _session(connect)
     with s:
@@ -54,8 +48,8 @@ def sub(key: str, out: str, connect: str | None = None) -> int:
 
         sb = s.declare_subscriber(key, cb)
         print("sub ready", flush=True)
-        while not stop.wait(0.1):
-            pass
+        while not stopped():
+            time.sleep(0.1)
         sb.undeclare()
     with open(out, "w") as f:
         json.dump(rows, f)
@@ -63,20 +57,20 @@ def sub(key: str, out: str, connect: str | None = None) -> int:
 
 
 def pub(key: str, rate_hz: float, connect: str | None = None) -> int:
-    stop = _stopper()
+    stopped = stop_on_signals(signal.SIGINT, signal.SIGTERM)
     zenoh, s = _session(connect)
     with s:
         p = s.declare_publisher(key, congestion_control=zenoh.CongestionControl.DROP, express=True,
                                 priority=zenoh.Priority.REAL_TIME)
         deadline = time.monotonic() + 10.0
-        while not p.matching_status.matching and time.monotonic() < deadline and not stop.is_set():
+        while not p.matching_status.matching and time.monotonic() < deadline and not stopped():
             time.sleep(0.01)
         print("pub ready", flush=True)
         packer = msgpack.Packer()
         period = 1.0 / rate_hz
         seq = 0
         t_next = time.monotonic()
-        while not stop.is_set():
+        while not stopped():
             p.put(packer.pack({"ver": 1, "id": 1, "seq": seq, "t": time.time(), "p": (1.0, 2.0, 3.0),
                                "vel": (0.1, 0.2, 0.3), "phase": "FORMATION", "run": 12345}))
             seq += 1

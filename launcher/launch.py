@@ -26,10 +26,12 @@ AGENT_PORT_BASE = 14540  # PX4 SITL convention: the offboard client of instance 
 SIM_PORT_BASE = 14580  # ... and PX4 instance n binds 14580 + n
 MAX_ID = 250
 # What an agent gets when the launcher dies (SIGKILLed, crashed): SIGKILL, not SIGTERM. The simulators get
-# SIGTERM and exit at once, so an agent's landing on exit has nothing left to land; and twice in the last six
-# clean-clone CI runs an agent ignored that SIGTERM (its main thread in a futex wait, its shutdown watchdog never
-# armed, no output), which left an orphan. The recorder keeps SIGTERM: it must close the log. A launcher that
-# stops normally still sends SIGINT / SIGTERM first (Supervisor.stop); a deployed agent is not its child.
+# SIGTERM and exit at once, so an agent's landing on exit has nothing left to land. It was chosen when agents
+# were left as orphans after that SIGTERM (twice in six clean-clone CI runs): the burst of SIGTERMs one death
+# sends (once per launcher thread the child is passed on to) re-entered the agent's handler, which deadlocked in
+# threading.Event.set. agent/signals.py has fixed that; SIGKILL stays, as nothing is lost by it. The recorder
+# keeps SIGTERM: it must close the log. A launcher that stops normally still sends SIGINT / SIGTERM first
+# (Supervisor.stop); a deployed agent is not its child.
 AGENT_DEATH_SIGNAL = signal.SIGKILL
 ROUTER_PORT = 7447  # --router: Zenoh's default router port (+ --port-offset)
 # --router on one machine: the router's priority (nice, and its session's autogroup). Nice -10 is ~9x the weight of

@@ -29,6 +29,7 @@ import msgpack
 
 from agent.formation import FormationPlan
 from agent.scenario import Scenario, ScenarioError, load_scenario
+from agent.signals import stop_on_signals
 from launcher import scene
 from launcher.logfile import (
     CMD_TOPIC,
@@ -261,17 +262,11 @@ def main(argv: list[str] | None = None) -> int:
     except Exception as exc:  # zenoh.ZError on a bad --zenoh file
         print(f"recorder: error: {exc}", file=sys.stderr)
         return 2
-    stopping = []
-
-    def on_signal(signum, frame) -> None:
-        stopping.append(signum)
-
-    signal.signal(signal.SIGINT, on_signal)
-    signal.signal(signal.SIGTERM, on_signal)
+    stopped = stop_on_signals(signal.SIGINT, signal.SIGTERM)
     meta = {"speed": str(clock.speed), "epoch": repr(clock.epoch_s), "wall_start": repr(time.time())}
     rec = Recorder(out, args.scenario, metadata=meta)
     try:
-        n = record_zenoh(rec, args.fleet, cfg, clock, lambda: bool(stopping),
+        n = record_zenoh(rec, args.fleet, cfg, clock, stopped,
                          on_ready=lambda: print(f"recorder: recording formation/{args.fleet}/** to {out}",
                                                 flush=True))
     finally:

@@ -21,6 +21,8 @@ import signal
 import sys
 import time
 
+from agent.signals import stop_on_signals
+
 DEFAULT_LISTEN = ("tcp/127.0.0.1:7447",)
 
 
@@ -95,15 +97,13 @@ def main_args(args) -> int:
         return 2
     if isinstance(endpoints, dict):  # per-mode form {router: [...], peer: [...]}
         endpoints = endpoints.get("router", [])
-    stopping: list[int] = []
-    signal.signal(signal.SIGINT, lambda *_: stopping.append(1))
-    signal.signal(signal.SIGTERM, lambda *_: stopping.append(1))
+    stopped = stop_on_signals(signal.SIGINT, signal.SIGTERM)
 
     def ready(_session) -> None:
         print(f"router ready {' '.join(endpoints)}", flush=True)
 
     try:
-        return serve(cfg, lambda: bool(stopping), ready)
+        return serve(cfg, stopped, ready)
     except zenoh.ZError as exc:
         print(f"formation router: cannot open the router: {str(exc).splitlines()[0] if str(exc) else exc}",
               file=sys.stderr)

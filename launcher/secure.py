@@ -36,6 +36,7 @@ import socket
 from collections.abc import Iterable, Mapping
 from pathlib import Path
 
+from agent.signals import stop_on_signals
 from launcher import keys
 
 ALL_MESSAGES = ("put", "delete", "declare_subscriber", "query", "declare_queryable", "reply",
@@ -259,9 +260,7 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("config", help="router JSON5 config written by prepare_secure_run")
     args = p.parse_args(argv)
     zenoh.init_log_from_env_or("warn")
-    stopping: list[int] = []
-    signal.signal(signal.SIGINT, lambda *_: stopping.append(1))
-    signal.signal(signal.SIGTERM, lambda *_: stopping.append(1))
+    stopped = stop_on_signals(signal.SIGINT, signal.SIGTERM)
     try:
         endpoints = json.loads(Path(args.config).read_text(encoding="utf-8"))["listen"]["endpoints"]
     except (OSError, ValueError, KeyError, TypeError) as exc:
@@ -272,7 +271,7 @@ def main(argv: list[str] | None = None) -> int:
         print(f"router ready {' '.join(endpoints)}", flush=True)
 
     try:
-        return run_router(args.config, lambda: bool(stopping), ready)
+        return run_router(args.config, stopped, ready)
     except zenoh.ZError as exc:
         print(f"launcher.secure: cannot open the router: {str(exc).splitlines()[0]}", file=sys.stderr)
         return 1

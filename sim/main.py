@@ -39,8 +39,8 @@ class _Parser(argparse.ArgumentParser):
         raise _UsageError(message)
 
 
-class _Stop(Exception):
-    pass
+class _Stop(BaseException):
+    """SIGINT / SIGTERM. Not an Exception: no `except Exception` on the way (a message handler's) may swallow it."""
 
 
 def _parser() -> argparse.ArgumentParser:
@@ -108,6 +108,11 @@ def main(argv: list[str] | None = None) -> int:
             pairs.append((transport, gcs))
 
         def stop(signum, frame):
+            # Once, then the copies are ignored: signals come in bursts (PR_SET_PDEATHSIG fires once per thread of
+            # a dying launcher that this process is passed on to). A second _Stop in the clean-up below would end
+            # the process with a traceback, a SIGTERM after Python restored the default handler at exit with -15.
+            signal.signal(signal.SIGINT, signal.SIG_IGN)
+            signal.signal(signal.SIGTERM, signal.SIG_IGN)
             raise _Stop()
 
         signal.signal(signal.SIGINT, stop)

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import os
 import signal
 import socket
 import subprocess
@@ -91,6 +92,18 @@ def test_cli_bad_input_is_one_line_and_exit_2(tmp_path: Path):
 
 @pytest.mark.parametrize("sig", [signal.SIGTERM, signal.SIGINT])
 def test_signal_exits_0_within_1_s(tmp_path: Path, sig):
+    _signal_exits_0_within_1_s(tmp_path, sig, copies=1)
+
+
+def test_a_burst_of_signals_exits_0_without_a_traceback(tmp_path: Path):
+    """One kill of the launcher sends a child several SIGTERMs (PR_SET_PDEATHSIG, once per thread of the dying
+    parent the child is passed on to). Before, a copy landing in the clean-up ended the sim with a `_Stop`
+    traceback (exit 1), or after Python restored the default handler with -15: 11 times in 15 bursts."""
+    for _ in range(3):
+        _signal_exits_0_within_1_s(tmp_path, signal.SIGTERM, copies=2000)
+
+
+def _signal_exits_0_within_1_s(tmp_path: Path, sig, copies: int):
     scen = tmp_path / "s.toml"
     scen.write_text(GOOD)
     client_port = free_udp_port()
@@ -106,7 +119,11 @@ def test_signal_exits_0_within_1_s(tmp_path: Path, sig):
         first = mav.parse_buffer(data)[0]
         assert first.get_type() == "HEARTBEAT" and first.get_srcSystem() == 2
         t0 = time.monotonic()
-        proc.send_signal(sig)
+        for _ in range(copies):
+            try:
+                os.kill(proc.pid, sig)
+            except ProcessLookupError:  # gone already: the burst outlived it
+                break
         rc = proc.wait(timeout=5.0)
         assert rc == 0
         assert time.monotonic() - t0 < 1.0

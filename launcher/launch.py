@@ -341,7 +341,7 @@ def run_launch(opts: LaunchOptions) -> int:
     def on_sigint(signum, frame):
         if seq is not None and not seq.interrupted:
             seq.interrupted = True  # land first, then stop
-            view.line("interrupted: landing the fleet (Ctrl-C again to stop at once)")
+            view.line_later("interrupted: landing the fleet (Ctrl-C again to stop at once)")
         else:
             raise KeyboardInterrupt
 

@@ -34,6 +34,7 @@ class LiveView:
         self._last_plain = -math.inf
         self._last_what = None
         self._last_draw = 0.0
+        self._later: list[str] = []
         if self.tty:
             from rich.console import Console
             from rich.live import Live
@@ -50,8 +51,16 @@ class LiveView:
         else:
             print(msg, file=self.stream, flush=True)
 
+    def line_later(self, msg: str) -> None:
+        """`line(msg)` at the next update: what a signal handler may call. A handler runs between two bytecodes of
+        the main thread, maybe in the middle of its own write to the same stream, where a second write raises
+        ("reentrant call inside BufferedWriter"); a list append cannot."""
+        self._later.append(msg)
+
     def update_fn(self, fleet):
         def update(what: str, timeline) -> None:
+            while self._later:
+                self.line(self._later.pop(0))
             now = fleet.now()
             statuses, states = fleet.snapshot()
             t_form = None if timeline.start_t is None else now - timeline.start_t
@@ -93,6 +102,8 @@ class LiveView:
         return Group(head, ProgressBar(total=1.0, completed=frac, width=60), tab)
 
     def close(self) -> None:
+        while self._later:  # nothing said from a handler is lost, however soon the run ends after it
+            self.line(self._later.pop(0))
         if self._live is not None:
             self._live.stop()
             self._live = None

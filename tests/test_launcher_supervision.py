@@ -50,6 +50,29 @@ def test_killing_the_launcher_leaves_no_child(tmp_path):
         kill_all(marker)
 
 
+def test_a_line_said_from_a_signal_handler_waits_for_the_next_update_or_the_close():
+    """The Ctrl-C handler must not write to stdout itself (it may interrupt the main thread's own write there,
+    where a second write raises): LiveView.line_later holds the line for the next update, or for close()."""
+    import io
+
+    from agent.scenario import load_scenario
+    from launcher.liveview import LiveView
+
+    sc = load_scenario(SHORT)
+    fleet = SimpleNamespace(now=lambda: 1.0, snapshot=lambda: ({}, {}), epoch=0.0)
+    out = io.StringIO()
+    view = LiveView(sc, stream=out)
+    update = view.update_fn(fleet)
+    view.line_later("interrupted: landing")
+    assert out.getvalue() == ""
+    update("landing", SimpleNamespace(start_t=None))
+    lines = out.getvalue().splitlines()
+    assert lines[0] == "interrupted: landing" and "landing" in lines[1]
+    view.line_later("said last")
+    view.close()
+    assert out.getvalue().splitlines()[-1] == "said last"
+
+
 def test_ctrl_c_lands_the_fleet_first_then_stops(tmp_path):
     out = tmp_path / "interrupted"
     marker = str(out / "scenario.toml")

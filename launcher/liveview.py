@@ -59,8 +59,7 @@ class LiveView:
 
     def update_fn(self, fleet):
         def update(what: str, timeline) -> None:
-            while self._later:
-                self.line(self._later.pop(0))
+            self._say_later()
             now = fleet.now()
             statuses, states = fleet.snapshot()
             t_form = None if timeline.start_t is None else now - timeline.start_t
@@ -101,9 +100,12 @@ class LiveView:
         head += f"   formation error {fe:.3f} m" if fe is not None else ""
         return Group(head, ProgressBar(total=1.0, completed=frac, width=60), tab)
 
-    def close(self) -> None:
-        while self._later:  # nothing said from a handler is lost, however soon the run ends after it
+    def _say_later(self) -> None:
+        while self._later:
             self.line(self._later.pop(0))
+
+    def close(self) -> None:
+        self._say_later()  # nothing said from a handler is lost, however soon the run ends after it
         if self._live is not None:
             self._live.stop()
             self._live = None

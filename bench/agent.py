@@ -8,6 +8,16 @@ Micro-benchmarks (plain loops in this process, median of 5 repetitions, us per c
 - setpoint_encode_us: agent.mavlink_link.MavlinkLink.send_attitude (checks, frame change, pymavlink pack +
   CRC) into a transport that drops the bytes.
 
+Tick CPU (`tick_cpu_us`: "back_to_back", "after_1ms", "after_10ms", "after_10ms_spinning"): the thread CPU time
+of one whole `Agent.tick` of vehicle 8 in its formation phase, in a lockstep fleet of the same 8 vehicles (memory
+transports: no socket, no Zenoh), median over its ticks. Back to back, its ticks follow each other's with only the
+fleet's own work in between, as in `--inproc`; "after_1ms" / "after_10ms": this process sleeps that long right
+before each of vehicle 8's ticks, as a real-time agent's loop does between its ticks (20 ms at 50 Hz);
+"after_10ms_spinning": it spins 10 ms in C instead (no interpreter loop, no memory traffic), never leaving the CPU.
+The code is the same in every case; the difference is what the core's caches and predictors lost meanwhile: the
+cost a real-time agent pays at every tick. Spinning tells the part lost to time passing (other work on the same
+physical core, such as a VM host's) from the part lost to sleeping.
+
 Start-up to first setpoint, defined as: a restarted agent of an airborne vehicle. A real `formation-sim`
 process (1 kHz physics, real time) is armed, taken off and left hovering in Hold by this benchmark; the fleet
 is in its formation phase (a Zenoh queryable here answers the late-join query with the fleet's last `start`
@@ -103,6 +113,63 @@ def micro(scenario_path: Path) -> dict:
     n1, n2 = max(10, int(5000 * LOOP_SCALE)), max(10, int(20000 * LOOP_SCALE))
     return {"control_law_us": _median_us(control, n1), "state_encode_us": _median_us(encode, n2),
             "state_decode_us": _median_us(decode, n2), "setpoint_encode_us": _median_us(setpoint, n2)}
+
+
+# ----------------------------------------------------------------------------------------------- tick CPU
+
+TICK_GAPS = {"back_to_back": (0.0, False), "after_1ms": (0.001, False), "after_10ms": (0.01, False),
+             "after_10ms_spinning": (0.01, True)}
+
+
+def _spinner(seconds: float):
+    """A function that keeps this thread busy in C for about `seconds` (calibrated here): no interpreter loop
+    and no memory traffic, so what it evicts from the caches is next to nothing."""
+    import collections
+    import itertools
+
+    def spin(n):
+        collections.deque(itertools.repeat(None, n), maxlen=0)
+
+    n = 100_000
+    t0 = time.perf_counter()
+    spin(n)
+    n = max(1, int(n * seconds / max(time.perf_counter() - t0, 1e-6)))
+    return lambda: spin(n)
+
+
+def tick_cpu(scenario_path: Path) -> dict:
+    """Thread CPU of vehicle VID's Agent.tick in a lockstep fleet, per gap slept before each of its ticks."""
+    from agent.phases import Phase
+    from launcher.inproc import InProcFleet
+    from launcher.sequence import Sequencer
+
+    sc = load_scenario(scenario_path)
+    out = {}
+    for name, (gap_s, spinning) in TICK_GAPS.items():
+        fleet = InProcFleet(sc, scenario_path)
+        agent = next(a for a in fleet.agents if a.vid == VID)
+        tick, cpu_ns = agent.tick, []
+        gap = _spinner(gap_s) if spinning else (lambda gap_s=gap_s: time.sleep(gap_s)) if gap_s else None
+
+        def measured(now=None, tick=tick, gap=gap, cpu_ns=cpu_ns, agent=agent):
+            if agent.phase != Phase.FORMATION:  # take-off and landing: not measured, no gap
+                tick(now)
+                return
+            if gap is not None:
+                gap()
+            c0 = time.thread_time_ns()
+            tick(now)
+            cpu_ns.append(time.thread_time_ns() - c0)
+
+        agent.tick = measured  # this instance only: the fleet's other agents tick unchanged
+        try:
+            Sequencer(sc, fleet, poll_s=0.1).run()
+        finally:
+            fleet.close()
+        if not cpu_ns:
+            raise RuntimeError(f"vehicle {VID} never ticked in its formation phase")
+        out[name] = round(statistics.median(cpu_ns) / 1e3, 1)
+    return out
 
 
 # ----------------------------------------------------------------------------------------------- start-up
@@ -225,6 +292,9 @@ def main(argv=None) -> int:
         fleet = f"benchagent{os.getpid()}"
         write(path, 8, rate_hz=50.0, fleet=fleet)
         res = micro(path)
+        tick_path = Path(d) / "tick8.toml"
+        write(tick_path, 8, rate_hz=50.0, duration_s=1.0 if a.quick else 6.0, fleet=fleet)
+        res["tick_cpu_us"] = tick_cpu(tick_path)
         runs = [startup(path, fleet) for _ in range(a.startup_runs)]
     res["startup_to_first_setpoint_s"] = round(statistics.median(r["to_first_setpoint_s"] for r in runs), 3)
     res["startup_to_first_mavlink_s"] = round(statistics.median(r["to_first_mavlink_s"] for r in runs), 3)

@@ -30,6 +30,8 @@ def test_agent_shape():
     for k in ("control_law_us", "state_encode_us", "state_decode_us", "setpoint_encode_us",
               "startup_to_first_setpoint_s"):
         assert isinstance(r[k], float) and r[k] > 0, k
+    assert set(r["tick_cpu_us"]) == {"back_to_back", "after_1ms", "after_10ms", "after_10ms_spinning"}
+    assert all(isinstance(v, float) and v > 0 for v in r["tick_cpu_us"].values())
 
 
 @pytest.mark.parametrize("n,topology,sims_per_process,pin", [(2, "mesh", 1, False), (2, "router", 2, True)])

@@ -549,41 +549,73 @@ class Agent:
 
     def run(self, stop: Callable[[], bool], max_ticks: int | None = None) -> None:
         """Tick on absolute run-clock deadlines until stop() is true (checked every period)."""
-        period, clock, st = self.period_s, self.clock, self.stats
-        t_next = clock.now()
-        while not stop():
-            now = clock.now()
-            late = now - t_next
-            if late >= period:  # overran whole periods: count them, do not burst to catch up
-                skipped = int(late // period)
-                st.deadline_misses += skipped
-                t_next += skipped * period
-                late = now - t_next
-            st.record(max(0.0, late))
-            self.tick(now)
-            if max_ticks is not None and st.ticks >= max_ticks:
-                return
-            t_next += period
-            clock.sleep_until(t_next)
+        run_agents([self], stop, max_ticks)
 
     def shutdown(self, wall_budget_s: float = 0.6) -> None:
         """Leave the vehicle safe: an airborne one goes to hold or lands (on_exit); wait briefly for the ack."""
+        shutdown_agents([self], wall_budget_s)
+
+    def _hand_over(self) -> int | None:
+        """The first half of shutdown: an airborne vehicle to hold or landing. The MAVLink command to wait for."""
         link = self.link
-        if link is not None and self.phase in AIRBORNE and link.failsafe is None:
-            now = self.clock.now()
-            if self.on_exit == "land":
-                link.land(now)
-                cmd = mav.MAV_CMD_NAV_LAND
-                self._enter(Phase.LANDING, now)
-            else:
-                link.set_mode(AUTO_LOITER, now)
-                cmd = mav.MAV_CMD_DO_SET_MODE
-                self._enter(Phase.READY, now)
-            deadline = time.monotonic() + wall_budget_s
-            while link.pending(cmd) and time.monotonic() < deadline:
-                time.sleep(0.01)
-                link.poll(self.clock.now())
+        if link is None or self.phase not in AIRBORNE or link.failsafe is not None:
+            return None
+        now = self.clock.now()
+        if self.on_exit == "land":
+            link.land(now)
+            self._enter(Phase.LANDING, now)
+            return mav.MAV_CMD_NAV_LAND
+        link.set_mode(AUTO_LOITER, now)
+        self._enter(Phase.READY, now)
+        return mav.MAV_CMD_DO_SET_MODE
+
+    def _final_status(self) -> None:
         try:
             self.bus.publish_status(wire.encode_status(self.status(self.clock.now())))
         except Exception:  # the session may already be closing; the status is best effort
             pass
+
+
+def run_agents(agents: list[Agent], stop: Callable[[], bool], max_ticks: int | None = None) -> None:
+    """Tick the agents on the absolute deadlines of their (one) run clock and period until stop() is true.
+
+    One agent is a vehicle's process; several (`formation-agent --id A --id B ...`, a simulation of many vehicles
+    on one machine) tick back to back at each deadline, each with its own bus and link, and each records its own
+    lateness: the later ones in the round also wait for the earlier ones' ticks. A round that overran whole periods
+    counts them as every agent's deadline misses and does not burst to catch up."""
+    first = agents[0]
+    period, clock = first.period_s, first.clock
+    if any(a.period_s != period or a.clock is not clock for a in agents):
+        raise ValueError("agents ticked together need one clock and one control period")
+    t_next = clock.now()
+    while not stop():
+        late = clock.now() - t_next
+        if late >= period:
+            skipped = int(late // period)
+            for a in agents:
+                a.stats.deadline_misses += skipped
+            t_next += skipped * period
+        for a in agents:
+            now = clock.now()
+            a.stats.record(max(0.0, now - t_next))
+            a.tick(now)
+        if max_ticks is not None and first.stats.ticks >= max_ticks:
+            return
+        t_next += period
+        clock.sleep_until(t_next)
+
+
+def shutdown_agents(agents: list[Agent], wall_budget_s: float = 0.6) -> None:
+    """Leave every vehicle safe: all hand-overs first, then one wait (at most wall_budget_s) for their acks, then
+    each agent's last status."""
+    waiting = [(a, cmd) for a in agents if (cmd := a._hand_over()) is not None]
+    deadline = time.monotonic() + wall_budget_s
+    while waiting and time.monotonic() < deadline:
+        waiting = [(a, cmd) for a, cmd in waiting if a.link.pending(cmd)]
+        if not waiting:
+            break
+        time.sleep(0.01)
+        for a, _ in waiting:
+            a.link.poll(a.clock.now())
+    for a in agents:
+        a._final_status()

@@ -3,6 +3,11 @@
     formation-agent --scenario S --id I [--zenoh CONFIG.json5] [--mavlink URL] [--speed X] [--epoch E]
                     [--on-exit hold|land] [--set key=value ...]
 
+Several vehicles' agents in one process (a simulation of many vehicles on one machine; onboard, one agent is one
+process): repeat --id, and give --mavlink and --zenoh once per --id, in the same order, or not at all. Each agent
+keeps its own Zenoh session and MAVLink link, as in a process of its own; they share the process's wake-ups (they
+tick back to back at each deadline, agent.loop.run_agents) and Zenoh's runtime threads.
+
 Bad input: one line on stderr, exit status 2 (no traceback). A resource that cannot be opened (MAVLink
 port in use, Zenoh endpoint) -> one line, exit 1. SIGINT / SIGTERM: the airborne vehicle is handed to
 PX4 Hold or lands (--on-exit, default comms.lost_action), the Zenoh session is closed, exit 0 within 2 s;
@@ -13,6 +18,7 @@ stderr, exit 1.
 from __future__ import annotations
 
 import argparse
+import contextlib
 import faulthandler
 import signal
 import sys
@@ -31,9 +37,12 @@ class _Parser(argparse.ArgumentParser):
 def _parser() -> argparse.ArgumentParser:
     p = _Parser(prog="formation-agent", description="One vehicle's formation agent (Zenoh + MAVLink).")
     p.add_argument("--scenario", required=True, help="scenario TOML file")
-    p.add_argument("--id", type=int, required=True, help="vehicle id in the scenario")
-    p.add_argument("--zenoh", metavar="CONFIG", help="Zenoh JSON5 config file (replaces [network])")
-    p.add_argument("--mavlink", metavar="URL", help="udpin:H:P | udpout:H:P | tcp:H:P | /dev/tty..:BAUD")
+    p.add_argument("--id", type=int, action="append", required=True,
+                   help="vehicle id in the scenario (repeat it for several agents in this process)")
+    p.add_argument("--zenoh", metavar="CONFIG", action="append", default=[],
+                   help="Zenoh JSON5 config file (replaces [network]); one per --id")
+    p.add_argument("--mavlink", metavar="URL", action="append", default=[],
+                   help="udpin:H:P | udpout:H:P | tcp:H:P | /dev/tty..:BAUD; one per --id")
     p.add_argument("--speed", type=float, help="run clock speed (FORMATION_SPEED)")
     p.add_argument("--epoch", type=float, help="run clock epoch, Unix s (FORMATION_EPOCH)")
     p.add_argument("--on-exit", choices=("hold", "land"), help="on SIGINT/SIGTERM (default comms.lost_action)")
@@ -48,12 +57,19 @@ def _fail(msg: str, code: int = 2) -> int:
 
 def main(argv: list[str] | None = None) -> int:
     args = _parser().parse_args(argv)
+    ids = args.id
+    if len(set(ids)) != len(ids):
+        return _fail(f"--id {_repeated(ids)} given twice")
+    for opt in ("zenoh", "mavlink"):
+        given = getattr(args, opt)
+        if given and len(given) != len(ids):
+            return _fail(f"--{opt} given {len(given)} time(s) for {len(ids)} --id: give one per --id, or none")
     from agent.clock import clock_from_args
     from agent.scenario import ScenarioError, load_scenario
 
     try:
         sc = load_scenario(args.scenario, args.set)
-        vehicle = sc.vehicle(args.id)
+        vehicles = [sc.vehicle(vid) for vid in ids]
     except ScenarioError as exc:
         return _fail(str(exc))
     try:
@@ -64,51 +80,64 @@ def main(argv: list[str] | None = None) -> int:
     import zenoh
 
     from agent.bus import ZenohBus, zenoh_config
-    from agent.loop import Agent
+    from agent.loop import Agent, run_agents, shutdown_agents
     from agent.mavlink_link import MavlinkLink, link_frame_options
     from agent.mavlink_transport import default_url, open_transport
 
-    try:
-        cfg = zenoh_config(sc.network, args.zenoh)
-    except Exception as exc:  # zenoh raises ZError for a bad or missing file
-        return _fail(f"--zenoh {args.zenoh}: {str(exc).splitlines()[0] if str(exc) else type(exc).__name__}")
-
-    link = None
-    if vehicle.role != "virtual":
-        url = args.mavlink or vehicle.mavlink or default_url(vehicle.id)
+    cfgs = []
+    for i in range(len(ids)):
+        zfile = args.zenoh[i] if args.zenoh else None
         try:
-            transport = open_transport(url)
-        except ValueError as exc:
-            return _fail(str(exc))
-        except OSError as exc:
-            return _fail(f"cannot open MAVLink {url}: {exc.strerror or exc}", 1)
-        link = MavlinkLink(transport, clock, sysid=vehicle.id, telemetry_hz=sc.control.rate_hz,
-                           **link_frame_options(sc, vehicle.id))
+            cfgs.append(zenoh_config(sc.network, zfile))
+        except Exception as exc:  # zenoh raises ZError for a bad or missing file
+            return _fail(f"--zenoh {zfile}: {str(exc).splitlines()[0] if str(exc) else type(exc).__name__}")
 
-    stopped = stop_on_signals(signal.SIGINT, signal.SIGTERM)
-    try:
-        try:
-            session = zenoh.open(cfg)
-        except Exception as exc:
-            return _fail(f"cannot open the Zenoh session: {str(exc).splitlines()[0] if str(exc) else exc}", 1)
-        with session:
-            bus = ZenohBus(session, sc.fleet, vehicle.id, [e.parent for e in sc.parents(vehicle.id)], clock)
-            agent = Agent(sc, vehicle.id, bus, clock, link, on_exit=args.on_exit)
+    links: list[MavlinkLink | None] = []
+    with contextlib.ExitStack() as stack:
+        for i, vehicle in enumerate(vehicles):
+            if vehicle.role == "virtual":
+                links.append(None)
+                continue
+            url = args.mavlink[i] if args.mavlink else vehicle.mavlink or default_url(vehicle.id)
             try:
-                agent.run(stopped)
-            finally:
-                # From here the process must end, whatever a library does in its close. (An agent once stayed
-                # in a futex wait after SIGTERM; that was its signal handler, deadlocked before this point, and
-                # agent/signals.py fixed it.) faulthandler's watchdog is a C thread: it needs no GIL to print
-                # every thread's stack to stderr (the run folder's agent log) and _exit(1).
-                faulthandler.dump_traceback_later(SHUTDOWN_WATCHDOG_S, exit=True)
-                agent.shutdown()
+                transport = open_transport(url)
+            except ValueError as exc:
+                return _fail(str(exc))
+            except OSError as exc:
+                return _fail(f"cannot open MAVLink {url}: {exc.strerror or exc}", 1)
+            link = MavlinkLink(transport, clock, sysid=vehicle.id, telemetry_hz=sc.control.rate_hz,
+                               **link_frame_options(sc, vehicle.id))
+            stack.callback(link.close)  # closed last, after every session
+            links.append(link)
+
+        stopped = stop_on_signals(signal.SIGINT, signal.SIGTERM)
+        agents, buses = [], []
+        for vehicle, cfg, link in zip(vehicles, cfgs, links, strict=True):
+            try:
+                session = zenoh.open(cfg)
+            except Exception as exc:
+                return _fail(f"cannot open the Zenoh session: {str(exc).splitlines()[0] if str(exc) else exc}", 1)
+            stack.enter_context(session)
+            bus = ZenohBus(session, sc.fleet, vehicle.id, [e.parent for e in sc.parents(vehicle.id)], clock)
+            buses.append(bus)
+            agents.append(Agent(sc, vehicle.id, bus, clock, link, on_exit=args.on_exit))
+        try:
+            run_agents(agents, stopped)
+        finally:
+            # From here the process must end, whatever a library does in its close. (An agent once stayed
+            # in a futex wait after SIGTERM; that was its signal handler, deadlocked before this point, and
+            # agent/signals.py fixed it.) faulthandler's watchdog is a C thread: it needs no GIL to print
+            # every thread's stack to stderr (the run folder's agent log) and _exit(1).
+            faulthandler.dump_traceback_later(SHUTDOWN_WATCHDOG_S, exit=True)
+            shutdown_agents(agents)
+            for bus in buses:
                 bus.close()
-        faulthandler.cancel_dump_traceback_later()
-    finally:
-        if link is not None:
-            link.close()
+    faulthandler.cancel_dump_traceback_later()
     return 0
+
+
+def _repeated(ids: list[int]) -> int:
+    return next(v for i, v in enumerate(ids) if v in ids[:i])
 
 
 if __name__ == "__main__":

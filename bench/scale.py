@@ -13,8 +13,10 @@ Figures (all over the window):
 - deadline_miss_fraction: periods skipped / periods due, summed over agents.
 - state_age_ms: receive time minus the sender's t of every accepted parent sample (the agents' latency probe,
   agent/probe.py, 0.1 ms bins); e2e_latency_ms: the parent's sample t -> the child's setpoint leaving it.
-- cpu_percent: utime + stime from /proc/<pid>/stat, % of one core; agent and sim means, total of all of them.
-- rss_mb: VmRSS at the end of the window, max over agents and over sims.
+- cpu_percent: utime + stime from /proc/<pid>/stat, % of one core; agent and sim means per vehicle (a process
+  of K vehicles' agents or sims counts its CPU / K for each), total of all of them; agent_by_parents, the mean
+  agent CPU by parent count, only with one agent per process (null otherwise: a process of K cannot be split).
+- rss_mb: VmRSS at the end of the window, max over agent processes and over sim processes.
 - zenoh_baseline_us: a bare Zenoh pub/sub pair (bench/zenoh_pair.py) of two more processes at HZ, same window.
 - topology (`--topology`): "mesh", every session a Zenoh peer of every other (the launcher's default), or
   "router", every session (agents, operator, the baseline pair) a client of one `formation router` process,
@@ -123,7 +125,8 @@ def topology_for(n: int, topology: str = "auto") -> str:
 
 def run(n: int, rate_hz: float, duration_s: float, port_offset: int = 5000, log=None,
         error_s: float = ERROR_S, topology: str = "auto", keep_logs: str | None = None,
-        sim_numba: bool = False, sims_per_process: int = 1, pin_cpus: bool = False) -> dict:
+        sim_numba: bool = False, sims_per_process: int = 1, pin_cpus: bool = False,
+        agents_per_process: int = 1) -> dict:
     log = log or (lambda msg: None)
     topology = topology_for(n, topology)
     if sim_numba:
@@ -145,7 +148,7 @@ def run(n: int, rate_hz: float, duration_s: float, port_offset: int = 5000, log=
         # The launcher's --router: the run's scenario then makes every session a client of that router.
         opts = LaunchOptions(scenario=str(src), out=str(d / "run"), port_offset=port_offset, quiet=True,
                              router=topology == "router", sims_per_process=sims_per_process,
-                             pin_cpus=pin_cpus)
+                             agents_per_process=agents_per_process, pin_cpus=pin_cpus)
         sc, out = prepare(opts)
         plan = FormationPlan(sc)
         sup = Supervisor(out / "logs")
@@ -227,37 +230,40 @@ def run(n: int, rate_hz: float, duration_s: float, port_offset: int = 5000, log=
             "deadline_miss_fraction": round(misses / (ticks + misses), 5) if ticks + misses else None,
             "state_age_ms": age_s,
             "e2e_latency_ms": {"p50": e2e_s["p50"], "p99": e2e_s["p99"]},
-            "cpu_percent": {"agent_mean": round(statistics.mean(cpu[p] for p in agents.values()), 2),
+            "cpu_percent": {"agent_mean": round(sum(cpu[p] for p in agents.values())
+                                                / sum(len(fleet.agent_vehicles[p]) for p in agents.values()), 2),
                             # per simulated vehicle: a process of K vehicles counts K times its CPU / K
                             "sim_mean": round(sum(cpu[p] for p in sims.values())
                                               / sum(fleet.sim_vehicles[p] for p in sims.values()), 2),
                             "total": round(sum(cpu.values()), 1),
                             # the "one agent with 3 parents" target's own figure: agent CPU by its parent count
-                            "agent_by_parents": _by_parents(sc, agents, cpu)},
+                            "agent_by_parents": _by_parents(sc, fleet.agent_vehicles, cpu)
+                            if agents_per_process == 1 else None},
             "rss_mb": {"agent_max": round(rss_a, 1), "sim_max": round(rss_s, 1)},
             "zenoh_baseline_us": {"one_way_p50": round(_pct(zlat, 0.5), 1) if zlat else None,
                                   "one_way_p99": round(_pct(zlat, 0.99), 1) if zlat else None},
             "formation_error_final_m": None if err is None else round(err, 4),
             "topology": topology,
             "sim_kernel": "numba" if sim_numba else "python",
-            "sims_per_process": sims_per_process, "pin_cpus": pin_cpus,
+            "sims_per_process": sims_per_process, "agents_per_process": agents_per_process, "pin_cpus": pin_cpus,
             # agents whose statuses bracket the window (the rate, miss and probe figures are theirs), and processes
             # that exited meanwhile: a run with fewer than N or any exit is not a whole fleet's figure
             "agents_reporting": len(rates), "exited": len(problems),
             "router_cpu_percent": round(sum(cpu[p] for p in others), 2) if others else None,  # in the total
         }
-        log("cpu % per agent: " + ", ".join(f"{name.split('-')[1]}: {cpu[pid]:.2f}" for name, pid in agents.items()))
-        log("cpu % per sim: " + ", ".join(f"{name.split('-')[1]}: {cpu[pid]:.2f}" for name, pid in sims.items()))
+        log("cpu % per agent process: " + ", ".join(f"{name}: {cpu[pid]:.2f}" for name, pid in agents.items()))
+        log("cpu % per sim process: " + ", ".join(f"{name}: {cpu[pid]:.2f}" for name, pid in sims.items()))
         if len(rates) < n or problems:
             log(f"warning: statuses of {len(rates)}/{n} agents; problems: {problems}")
         return res
 
 
-def _by_parents(sc, agents: dict[str, int], cpu: dict[int, float]) -> dict[str, float]:
-    """Mean CPU % of the agents with k parents, by k (a string: a JSON key); the leader has none."""
+def _by_parents(sc, agent_vehicles: dict[int, list[int]], cpu: dict[int, float]) -> dict[str, float]:
+    """Mean CPU % of the agent processes of one vehicle with k parents, by k (a string: a JSON key); the leader has
+    none. agent_vehicles: the launcher's agent pid -> its vehicles (one each here)."""
     groups: dict[int, list[float]] = {}
-    for name, pid in agents.items():
-        groups.setdefault(len(sc.parents(int(name.split("-")[1]))), []).append(cpu[pid])
+    for pid, (vid,) in agent_vehicles.items():
+        groups.setdefault(len(sc.parents(vid)), []).append(cpu[pid])
     return {str(k): round(statistics.mean(v), 2) for k, v in sorted(groups.items())}
 
 
@@ -314,6 +320,8 @@ def main(argv=None) -> int:
     ap.add_argument("--sim-numba", action="store_true", help="the sims' inner loop numba-compiled (the 'fast' extra)")
     ap.add_argument("--sims-per-process", type=int, default=1, metavar="K",
                     help="K simulated vehicles per formation-sim process (default 1: a sim per vehicle)")
+    ap.add_argument("--agents-per-process", type=int, default=1, metavar="K",
+                    help="K vehicles' agents per formation-agent process (default 1: an agent per vehicle)")
     ap.add_argument("--pin-cpus", action="store_true", help="vehicle i's agent and sim on CPU (i - 1) mod CPUs")
     ap.add_argument("--json", action="store_true")
     a = ap.parse_args(argv)
@@ -321,7 +329,8 @@ def main(argv=None) -> int:
         res = run(a.vehicles, a.rate, a.duration, a.port_offset,
                   log=None if a.json else (lambda m: print(f"[bench.scale] {m}", file=sys.stderr, flush=True)),
                   error_s=a.error_s, topology=a.topology, keep_logs=a.keep_logs, sim_numba=a.sim_numba,
-                  sims_per_process=a.sims_per_process, pin_cpus=a.pin_cpus)
+                  sims_per_process=a.sims_per_process, pin_cpus=a.pin_cpus,
+                  agents_per_process=a.agents_per_process)
     except LaunchError as e:  # refused before anything started
         print(f"bench.scale: {e}", file=sys.stderr)
         return 2

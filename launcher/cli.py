@@ -40,7 +40,8 @@ def cmd_launch(args) -> int:
     kw = dict(scenario=args.scenario, out=args.out, speed=args.speed, inproc=args.inproc, overrides=tuple(args.set),
               force=args.force, overwrite=args.overwrite, port_offset=args.port_offset, quiet=args.quiet,
               secure=args.secure, router=args.router, workers=args.workers,
-              sims_per_process=args.sims_per_process, pin_cpus=args.pin_cpus)
+              sims_per_process=args.sims_per_process, agents_per_process=args.agents_per_process,
+              pin_cpus=args.pin_cpus)
     return run_launch(LaunchOptions(**kw))
 
 
@@ -125,6 +126,9 @@ def build_parser() -> argparse.ArgumentParser:
     la.add_argument("--sims-per-process", type=int, default=1, metavar="K", help="simulate K vehicles in each "
                     "formation-sim process (default 1, as PX4 SITL runs one instance per vehicle; more share "
                     "wake-ups and save CPU, docs/PERFORMANCE.md)")
+    la.add_argument("--agents-per-process", type=int, default=1, metavar="K", help="run K vehicles' agents in each "
+                    "formation-agent process, each with its own Zenoh session and MAVLink link (default 1, as "
+                    "onboard; more share wake-ups and save CPU in a simulation on one machine, docs/PERFORMANCE.md)")
     la.add_argument("--pin-cpus", action="store_true", help="confine vehicle i's agent and simulator to CPU "
                     "(i - 1) mod the CPUs this launcher may use, so each pair shares one CPU's caches")
     la.set_defaults(func=cmd_launch)

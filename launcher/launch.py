@@ -62,6 +62,7 @@ class LaunchOptions:
     router: bool = False  # every session a client of one local `formation router` instead of a peer mesh
     workers: int = 1  # --inproc: the lockstep run split over this many processes (launcher/inproc_workers.py)
     sims_per_process: int = 1  # simulated vehicles per formation-sim process (sim/main.py: shared wake-ups)
+    agents_per_process: int = 1  # vehicles' agents per formation-agent process (agent/main.py: shared wake-ups)
     pin_cpus: bool = False  # each vehicle's agent and sim on one CPU (vehicle_cpus)
     extra_agent_args: tuple[str, ...] = field(default_factory=tuple)
 
@@ -81,6 +82,11 @@ def _check_options(opts: LaunchOptions) -> None:
         raise LaunchError(f"--sims-per-process must be >= 1, got {opts.sims_per_process}")
     if opts.inproc and opts.sims_per_process != 1:
         raise LaunchError("--sims-per-process groups the simulator processes of a multi-process run; --inproc has "
+                          "none")
+    if opts.agents_per_process < 1:
+        raise LaunchError(f"--agents-per-process must be >= 1, got {opts.agents_per_process}")
+    if opts.inproc and opts.agents_per_process != 1:
+        raise LaunchError("--agents-per-process groups the agent processes of a multi-process run; --inproc has "
                           "none")
     if opts.inproc and opts.pin_cpus:
         raise LaunchError("--pin-cpus places the processes of a multi-process run; --inproc has none")
@@ -152,7 +158,15 @@ def sim_groups(vehicles, per_process: int, n_cpus: int = 1) -> list[list[int]]:
     """The simulated (non-virtual) vehicles' ids, in id order, in groups of per_process: one formation-sim
     process each (one, the PX4 SITL shape, by default). With n_cpus > 1 (--pin-cpus) a group only holds vehicles
     of one CPU (vehicle_cpus), so the process can be pinned with their agents."""
-    ids = [v.id for v in vehicles if v.role != "virtual"]
+    return id_groups([v.id for v in vehicles if v.role != "virtual"], per_process, n_cpus)
+
+
+def agent_groups(vehicles, per_process: int, n_cpus: int = 1) -> list[list[int]]:
+    """Every vehicle's id (virtual leaders included: they have an agent), grouped as sim_groups groups the sims."""
+    return id_groups([v.id for v in vehicles], per_process, n_cpus)
+
+
+def id_groups(ids: list[int], per_process: int, n_cpus: int = 1) -> list[list[int]]:
     out = []
     for cpu in range(n_cpus):
         mine = [vid for vid in ids if (vid - 1) % n_cpus == cpu]
@@ -181,11 +195,16 @@ def vehicle_cpus(ids: list[int], cpus: list[int]) -> frozenset[int] | None:
 
 
 def sim_process_name(ids: list[int]) -> str:
+    return process_name("sim", ids)
+
+
+def process_name(role: str, ids: list[int]) -> str:
+    """"sim-7" for one vehicle; "sims-2-3" for a run of ids; "sims-1+3+5" otherwise (role "agent": "agents-...")."""
     if len(ids) == 1:
-        return f"sim-{ids[0]}"
+        return f"{role}-{ids[0]}"
     if ids == list(range(ids[0], ids[-1] + 1)):
-        return f"sims-{ids[0]}-{ids[-1]}"
-    return "sims-" + "+".join(map(str, ids))
+        return f"{role}s-{ids[0]}-{ids[-1]}"
+    return f"{role}s-" + "+".join(map(str, ids))
 
 
 class MultiProcessFleet:
@@ -201,6 +220,7 @@ class MultiProcessFleet:
         self.operator = None
         self.children_by_role: dict[str, list] = {"router": [], "recorder": [], "sim": [], "agent": []}
         self.sim_vehicles: dict[int, int] = {}  # sim process pid -> how many vehicles it simulates
+        self.agent_vehicles: dict[int, list[int]] = {}  # agent process pid -> the vehicles whose agents it runs
 
     def _zenoh_args(self, member: str, vid: int | None = None) -> list[str]:
         if self.secure is None:
@@ -250,7 +270,8 @@ class MultiProcessFleet:
         self._start_vehicles(py, scen, env, clock_args)
 
     def _start_vehicles(self, py: str, scen: str, env: dict, clock_args: list[str]) -> None:
-        """The simulators (sims_per_process vehicles each) and one agent per vehicle, on PX4 SITL's ports."""
+        """The simulators (sims_per_process vehicles each) and the agents (agents_per_process each; one, as on
+        the vehicles themselves, by default), on PX4 SITL's ports."""
         max_vid = max(self.sc.ids)
         ports = {v.id: mavlink_ports(v.id, max_vid, self.opts.port_offset) for v in self.sc.vehicles}
         # --pin-cpus: the CPUs this launcher may use (its own affinity)
@@ -260,14 +281,21 @@ class MultiProcessFleet:
                                    cpus=cpus and vehicle_cpus(ids, cpus))
             self.children_by_role["sim"].append(child)
             self.sim_vehicles[child.pid] = len(ids)
-        for v in self.sc.vehicles:
-            argv = [py, "-m", "agent.main", "--scenario", scen, "--id", str(v.id)] + clock_args
-            argv += self._zenoh_args("agent", v.id)
-            if v.role != "virtual":
-                argv += ["--mavlink", v.mavlink or f"udpin:127.0.0.1:{ports[v.id][0]}"]
-            self.children_by_role["agent"].append(self.sup.spawn(f"agent-{v.id}", argv + list(
-                self.opts.extra_agent_args), env, cpus=cpus and vehicle_cpus([v.id], cpus),
+        by_id = {v.id: v for v in self.sc.vehicles}
+        for ids in agent_groups(self.sc.vehicles, self.opts.agents_per_process, len(cpus) if cpus else 1):
+            argv = [py, "-m", "agent.main", "--scenario", scen] + clock_args
+            for vid in ids:
+                argv += ["--id", str(vid)]
+            for vid in ids:
+                argv += self._zenoh_args("agent", vid)
+            if any(by_id[vid].role != "virtual" for vid in ids):
+                # one per --id (agent/main.py), a virtual leader's unused
+                for vid in ids:
+                    argv += ["--mavlink", by_id[vid].mavlink or f"udpin:127.0.0.1:{ports[vid][0]}"]
+            self.children_by_role["agent"].append(self.sup.spawn(process_name("agent", ids), argv + list(
+                self.opts.extra_agent_args), env, cpus=cpus and vehicle_cpus(ids, cpus),
                 death_signal=AGENT_DEATH_SIGNAL))
+            self.agent_vehicles[self.children_by_role["agent"][-1].pid] = list(ids)
 
     # FleetIO
     def now(self) -> float:

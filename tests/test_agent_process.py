@@ -131,6 +131,9 @@ def zcfg():
     (["--scenario", "{path}", "--id", "2", "--set", "control.gamma=-1"], "control.gamma"),
     (["--scenario", "{path}", "--id", "2", "--zenoh", "/nonexistent.json5"], "--zenoh"),
     (["--id", "2"], "required"),
+    (["--scenario", "{path}", "--id", "2", "--id", "2"], "--id 2 given twice"),
+    (["--scenario", "{path}", "--id", "2", "--id", "3", "--mavlink", "udpin:127.0.0.1:14540"], "one per --id"),
+    (["--scenario", "{path}", "--id", "2", "--id", "3", "--zenoh", "a.json5"], "one per --id"),
 ])
 def test_bad_input_is_one_line_and_exit_2(fleet, argv, needle):
     _, path = fleet
@@ -189,17 +192,60 @@ def test_signal_hands_over_and_exits_within_2s(fleet, spawn, sig, on_exit, mode)
         th.join(timeout=2)
 
 
-def test_fleet_with_real_formation_sim(fleet, spawn):
+def test_one_process_of_two_agents_hands_both_over_and_exits_within_2s(fleet, spawn):
+    """`--id 2 --id 3`: two agents in one process, each on its own PX4; SIGTERM hands both over at once (one
+    shared wait for the acks, not one after the other) and closes both sessions."""
+    name, path = fleet
+    ports = {2: free_udp_port(), 3: free_udp_port()}
+    stop = threading.Event()
+    pxs = {vid: run_fake_px4(ports[vid], stop, sysid=vid, start=start) for vid, start in
+           ((2, (0.5, 0.0, 0.0)), (3, (-0.5, 0.3, 0.0)))}
+    try:
+        with zenoh.open(zcfg()) as s:
+            w = Watcher(s, name)
+            p = spawn(agent_cmd(path, 2, "--id", "3", "--mavlink", f"udpin:127.0.0.1:{ports[2]}",
+                                "--mavlink", f"udpin:127.0.0.1:{ports[3]}", "--on-exit", "land"))
+            w.wait(lambda st: all(st.get(i, {}).get("ready") for i in (2, 3)), 10.0)
+            r = send_command(name, "takeoff", expect=[2, 3], zenoh_config=zcfg())
+            assert r.missing == () and r.acked == {2: "ok", 3: "ok"}
+            w.wait(lambda st: all(st[i]["phase"] == "READY" for i in (2, 3)), 10.0)
+            for px, _ in pxs.values():
+                assert px.mode == "LOITER" and px.armed
+                px.mode = "OFFBOARD"
+            t0 = time.monotonic()
+            p.send_signal(signal.SIGTERM)
+            p.wait(timeout=5)
+            dt = time.monotonic() - t0
+            assert p.returncode == 0, p.stderr.read().decode()
+            assert dt < 2.0
+            assert [px.mode for px, _ in pxs.values()] == ["LAND", "LAND"]
+            for vid in (2, 3):
+                assert list(s.liveliness().get(f"formation/{name}/vehicle/{vid}/alive", timeout=0.5)) == []
+    finally:
+        stop.set()
+        for _, th in pxs.values():
+            th.join(timeout=2)
+
+
+@pytest.mark.parametrize("grouped", [False, True], ids=["an agent per process", "three agents in one process"])
+def test_fleet_with_real_formation_sim(fleet, spawn, grouped):
     """Virtual leader + two followers (agents) + two formation-sim processes, all over UDP and Zenoh."""
     name, path = fleet
     epoch, speed = time.time(), 1.0
     clock_args = ["--speed", str(speed), "--epoch", repr(epoch)]
-    spawn(agent_cmd(path, 1, *clock_args))
+    if not grouped:
+        spawn(agent_cmd(path, 1, *clock_args))
+    urls = {1: "udpin:127.0.0.1:9"}  # vehicle 1 is virtual: a grouped process takes one URL per --id, unused here
     for vid in (2, 3):
         pa, ps = free_udp_port(), free_udp_port()
         spawn([sys.executable, "-m", "sim.main", "--scenario", path, "--id", str(vid), "--bind",
                f"127.0.0.1:{ps}", "--remote", f"127.0.0.1:{pa}", *clock_args])
-        spawn(agent_cmd(path, vid, "--mavlink", f"udpin:127.0.0.1:{pa}", *clock_args))
+        urls[vid] = f"udpin:127.0.0.1:{pa}"
+        if not grouped:
+            spawn(agent_cmd(path, vid, "--mavlink", urls[vid], *clock_args))
+    if grouped:
+        spawn(agent_cmd(path, 1, "--id", "2", "--id", "3", *[a for vid in (1, 2, 3) for a in ("--mavlink", urls[vid])],
+                        *clock_args))
     clock = RunClock(speed, epoch)
     with zenoh.open(zcfg()) as s:
         w = Watcher(s, name)

@@ -34,23 +34,27 @@ def test_agent_shape():
     assert all(isinstance(v, float) and v > 0 for v in r["tick_cpu_us"].values())
 
 
-@pytest.mark.parametrize("n,topology,sims_per_process,pin", [(2, "mesh", 1, False), (2, "router", 2, True)])
-def test_scale_shape(n, topology, sims_per_process, pin):
+@pytest.mark.parametrize("n,topology,sims_per_process,agents_per_process,pin",
+                         [(2, "mesh", 1, 1, False), (2, "router", 2, 2, True)])
+def test_scale_shape(n, topology, sims_per_process, agents_per_process, pin):
     r = _run("bench.scale", "--vehicles", str(n), "--rate", "50", "--duration", "1", "--error-s", "0.5",
-             "--topology", topology, "--sims-per-process", str(sims_per_process), *(["--pin-cpus"] if pin else []),
-             timeout=90.0)
+             "--topology", topology, "--sims-per-process", str(sims_per_process),
+             "--agents-per-process", str(agents_per_process), *(["--pin-cpus"] if pin else []), timeout=90.0)
     assert set(r) == {"vehicles", "rate_hz", "duration_s", "achieved_rate_hz", "deadline_miss_fraction",
                       "state_age_ms", "e2e_latency_ms", "cpu_percent", "rss_mb", "zenoh_baseline_us",
                       "formation_error_final_m", "topology", "router_cpu_percent", "sim_kernel",
-                      "sims_per_process", "agents_reporting", "exited", "pin_cpus"}
+                      "sims_per_process", "agents_per_process", "agents_reporting", "exited", "pin_cpus"}
     assert r["agents_reporting"] == n and r["exited"] == 0
     assert r["sims_per_process"] == sims_per_process and r["cpu_percent"]["sim_mean"] > 0 and r["pin_cpus"] == pin
+    assert r["agents_per_process"] == agents_per_process and r["cpu_percent"]["agent_mean"] > 0
+    # the mean CPU by parent count needs an agent per process (a process of two cannot be split)
+    assert (r["cpu_percent"]["agent_by_parents"] is None) == (agents_per_process > 1)
     assert r["topology"] == topology and (r["router_cpu_percent"] is None) == (topology == "mesh")
     assert set(r["achieved_rate_hz"]) == {"min", "p50"} and set(r["state_age_ms"]) == {"p50", "p99", "max"}
     assert set(r["e2e_latency_ms"]) == {"p50", "p99"}
     assert set(r["cpu_percent"]) == {"agent_mean", "sim_mean", "total", "agent_by_parents"}
     by_parents = r["cpu_percent"]["agent_by_parents"]  # the leader has no parent, vehicle 2 follows it
-    assert set(by_parents) == {"0", "1"} and all(v > 0 for v in by_parents.values())
+    assert by_parents is None or set(by_parents) == {"0", "1"} and all(v > 0 for v in by_parents.values())
     assert set(r["rss_mb"]) == {"agent_max", "sim_max"}
     assert set(r["zenoh_baseline_us"]) == {"one_way_p50", "one_way_p99"}
     assert r["vehicles"] == n and r["achieved_rate_hz"]["min"] > 0

@@ -118,17 +118,22 @@ def test_router_with_inproc_or_secure_is_refused_in_one_line(tmp_path, extra):
     assert not (out / "logs").exists()
 
 
+def _fly_in_formation(out: Path, *extra) -> None:
+    """A real launch at 3x that exits 0 with the triangle converged and every vehicle at its altitude."""
+    r = launch(out, "--speed", "3", *extra)
+    assert r.returncode == 0, r.stderr
+    rep = json.loads((out / "report.json").read_text())
+    assert rep["formation_error_m"]["final"] < 0.10 and rep["convergence_time_s"] is not None
+    for v in rep["vehicles"].values():
+        assert v["altitude_error_final_m"] < 0.10 and v["failsafe"] is None
+
+
 @pytest.mark.slow
 def test_two_vehicles_in_one_sim_process_fly_the_same_formation(tmp_path):
     out = tmp_path / "k2"
     marker = str(out / "scenario.toml")
     try:
-        r = launch(out, "--speed", "3", "--port-offset", "310", "--sims-per-process", "2")
-        assert r.returncode == 0, r.stderr
-        rep = json.loads((out / "report.json").read_text())
-        assert rep["formation_error_m"]["final"] < 0.10 and rep["convergence_time_s"] is not None
-        for v in rep["vehicles"].values():
-            assert v["altitude_error_final_m"] < 0.10 and v["failsafe"] is None
+        _fly_in_formation(out, "--port-offset", "310", "--sims-per-process", "2")
         logs = sorted(p.name for p in (out / "logs").iterdir() if p.name.startswith("sim"))
         assert logs == ["sims-2-3.log"]  # one simulator process for both vehicles
         text = (out / "logs" / "sims-2-3.log").read_text()
@@ -139,8 +144,25 @@ def test_two_vehicles_in_one_sim_process_fly_the_same_formation(tmp_path):
         kill_all(marker)
 
 
+@pytest.mark.slow
+def test_every_agent_in_one_process_flies_the_same_formation(tmp_path):
+    """--agents-per-process: the agents of vehicles 1-3 in one formation-agent process (each with its own Zenoh
+    session and MAVLink link), a sim per vehicle: the same formation as one agent per process."""
+    out = tmp_path / "a3"
+    marker = str(out / "scenario.toml")
+    try:
+        _fly_in_formation(out, "--port-offset", "330", "--agents-per-process", "3")
+        logs = sorted(p.name for p in (out / "logs").iterdir() if p.name.startswith("agent"))
+        assert logs == ["agents-1-3.log"]  # one agent process for the three vehicles
+        assert pids_with(marker) == []
+    finally:
+        kill_all(marker)
+
+
 @pytest.mark.parametrize(("extra", "needle"), [(["--sims-per-process", "0"], "must be >= 1"),
                                                (["--sims-per-process", "2", "--inproc"], "--inproc has none"),
+                                               (["--agents-per-process", "0"], "must be >= 1"),
+                                               (["--agents-per-process", "3", "--inproc"], "--inproc has none"),
                                                (["--pin-cpus", "--inproc"], "--pin-cpus places the processes")])
 def test_process_placement_options_are_refused_in_one_line_when_they_cannot_apply(tmp_path, extra, needle):
     out = tmp_path / "no"

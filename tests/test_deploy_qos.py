@@ -87,9 +87,16 @@ def test_latest_value_state_subscriber_never_grows():
                 time.sleep(0.02)
             for i in range(2000):
                 parent.publish_state(str(i).encode())
-            time.sleep(0.5)
+            # The state publisher's DROP congestion control may drop the burst's tail while the tx queue is full
+            # (a CI run kept 752 as the newest). Once the queue has drained, one more sample must arrive and be
+            # the newest one kept.
+            while time.monotonic() < end + 10.0:
+                time.sleep(0.05)
+                parent.publish_state(b"last")
+                if any(data == b"last" for _, _, data in child._states):
+                    break
             got = child.drain_states()
-            assert 0 < len(got) <= INBOX and got[-1][2] == b"1999", (len(got), got[-1:])
+            assert 0 < len(got) <= INBOX and got[-1][2] == b"last", (len(got), got[-1:])
         finally:
             parent.close()
             child.close()

@@ -21,14 +21,16 @@ import sys
 import time
 from pathlib import Path
 
-# (vehicles, control rate Hz, Zenoh topology, simulated vehicles per sim process): the peer mesh where it is the
-# launcher's default, one router where the mesh's N^2 links cost more than the extra hop (16 at 100 Hz is measured
-# both ways). One sim process per vehicle (PX4 SITL's shape) everywhere, and again with 4 vehicles per sim process
-# (`--sims-per-process`, shared wake-ups) where the machine is tight. 48 vehicles at 50 Hz with one sim each want
-# ~290 % of this 2-core machine and do not fly (docs/PERFORMANCE.md); they are measured at 20 Hz too.
-SCALE = [(4, 100, "mesh", 1), (8, 100, "mesh", 1), (16, 100, "mesh", 1), (16, 100, "router", 1),
-         (16, 100, "mesh", 4), (4, 50, "mesh", 1), (8, 50, "mesh", 1), (16, 50, "mesh", 1), (32, 50, "router", 1),
-         (32, 50, "router", 4), (48, 20, "router", 1), (48, 50, "router", 8)]
+# (vehicles, control rate Hz, Zenoh topology, simulated vehicles per sim process, agents per agent process): the
+# peer mesh where it is the launcher's default, one router where the mesh's N^2 links cost more than the extra hop
+# (16 at 100 Hz is measured both ways). One sim and one agent process per vehicle (PX4 SITL's shape) everywhere,
+# and again with 4 vehicles per sim process (`--sims-per-process`, shared wake-ups) where the machine is tight, and
+# with the agents grouped alike (`--agents-per-process`). 48 vehicles at 50 Hz with one sim each want ~290 % of
+# this 2-core machine and do not fly (docs/PERFORMANCE.md); they are measured at 20 Hz too.
+SCALE = [(4, 100, "mesh", 1, 1), (8, 100, "mesh", 1, 1), (16, 100, "mesh", 1, 1), (16, 100, "router", 1, 1),
+         (16, 100, "mesh", 4, 1), (16, 100, "mesh", 4, 4), (4, 50, "mesh", 1, 1), (8, 50, "mesh", 1, 1),
+         (16, 50, "mesh", 1, 1), (32, 50, "router", 1, 1), (32, 50, "router", 4, 1), (32, 50, "router", 4, 4),
+         (48, 20, "router", 1, 1), (48, 50, "router", 8, 1), (48, 50, "router", 8, 8)]
 SCALE_WINDOW_S = 10.0
 INPROC = [1, 16, 64]
 INPROC_WORKERS = [1, 2]
@@ -64,8 +66,8 @@ def run(out: Path, runs: int, only: set[str], max_n: int = 10**6, pause_s: float
                       600.0) for n in INPROC for w in INPROC_WORKERS]
         if "scale" in only:
             jobs += [("scale", ["--vehicles", str(n), "--rate", str(hz), "--duration", str(SCALE_WINDOW_S),
-                                "--topology", topo, "--sims-per-process", str(k)], 400.0)
-                     for n, hz, topo, k in SCALE if n <= max_n]
+                                "--topology", topo, "--sims-per-process", str(k), "--agents-per-process", str(ka)],
+                      400.0) for n, hz, topo, k, ka in SCALE if n <= max_n]
         for bench, args, timeout in jobs:
             # This VM's cores run slower under sustained load (bench.agent's control law: 11.9 us on an idle
             # machine, 15.0 us inside a back-to-back matrix); a pause lets each run start from the same state.
@@ -116,19 +118,20 @@ def report(path: Path, figure: Path | None) -> str:
     for r in ok:
         if r["bench"] == "scale":
             res = r["result"]
-            key = (res["vehicles"], res["rate_hz"], res.get("topology", "mesh"), res.get("sims_per_process", 1))
+            key = (res["vehicles"], res["rate_hz"], res.get("topology", "mesh"), res.get("sims_per_process", 1),
+                   res.get("agents_per_process", 1))
             scale.setdefault(key, []).append(res)
-    lines.append("| N | rate Hz | topology | vehicles per sim | runs | achieved min / p50 Hz | misses % | "
-                 "state age p50 / p99 / max ms | "
+    lines.append("| N | rate Hz | topology | vehicles per sim / agent process | runs | achieved min / p50 Hz | "
+                 "misses % | state age p50 / p99 / max ms | "
                  "e2e p50 / p99 ms | CPU agent / sim / total % | RSS agent / sim MB | Zenoh one-way p50 / p99 us "
                  "| age p50 / Zenoh p50 | formation error m |")
     lines.append("|---|---|---|---|---|---|---|---|---|---|---|---|---|---|")
-    for (n, hz, topo, k), rs in sorted(scale.items(), key=lambda kv: (-kv[0][1], kv[0][0], kv[0][2], kv[0][3])):
+    for (n, hz, topo, k, ka), rs in sorted(scale.items(), key=lambda kv: (-kv[0][1], kv[0][0], *kv[0][2:])):
         age50, z50 = _med(rs, "state_age_ms", "p50"), _med(rs, "zenoh_baseline_us", "one_way_p50")
         ratio = None if not (age50 and z50) else age50 * 1e3 / z50
         miss = _med(rs, "deadline_miss_fraction")
         lines.append(
-            f"| {n} | {hz:g} | {topo} | {k} | {len(rs)} | {_fmt(_med(rs, 'achieved_rate_hz', 'min'), 2)} / "
+            f"| {n} | {hz:g} | {topo} | {k} / {ka} | {len(rs)} | {_fmt(_med(rs, 'achieved_rate_hz', 'min'), 2)} / "
             f"{_fmt(_med(rs, 'achieved_rate_hz', 'p50'), 2)} | {_fmt(None if miss is None else 100 * miss, 3)} | "
             f"{_fmt(age50, 2)} / {_fmt(_med(rs, 'state_age_ms', 'p99'), 2)} / "
             f"{_fmt(_med(rs, 'state_age_ms', 'max'))} | "
@@ -153,13 +156,16 @@ def report(path: Path, figure: Path | None) -> str:
         for k in ("control_law_us", "state_encode_us", "state_decode_us", "setpoint_encode_us",
                   "startup_to_first_mavlink_s", "startup_to_first_setpoint_s"):
             lines.append(f"| {k} | {_fmt(_med(agent, k), 2)} |")
-    # One agent's CPU at 50 Hz with 3 parents (the target): the scale runs' agents with 3 parents, by fleet size.
+        for gap in ("back_to_back", "after_1ms", "after_10ms", "after_10ms_spinning"):
+            lines.append(f"| tick_cpu_us.{gap} | {_fmt(_med(agent, 'tick_cpu_us', gap), 1)} |")
+    # One agent's CPU at 50 Hz with 3 parents (the target): the scale runs' agents with 3 parents, by fleet size
+    # (runs with one agent per process only: a process of several cannot be split).
     three = {k: [r["cpu_percent"]["agent_by_parents"]["3"] for r in rs
-                 if "3" in r["cpu_percent"].get("agent_by_parents", {})] for k, rs in scale.items() if k[1] == 50}
+                 if "3" in (r["cpu_percent"].get("agent_by_parents") or {})] for k, rs in scale.items() if k[1] == 50}
     if any(three.values()):
         lines += ["", "| N | topology | vehicles per sim | runs | CPU of an agent with 3 parents at 50 Hz, % |",
                   "|---|---|---|---|---|"]
-        for (n, _hz, topo, k), v in sorted(three.items()):
+        for (n, _hz, topo, k, _ka), v in sorted(three.items()):
             if v:
                 lines.append(f"| {n} | {topo} | {k} | {len(v)} | {statistics.median(v):.2f} |")
     errors = [r for r in rows if "error" in r]
@@ -183,8 +189,8 @@ def _figure(scale: dict, path: Path) -> None:
     for hz, marker, color in ((100.0, "o", "tab:blue"), (50.0, "s", "tab:red")):
         # one curve per rate: the router rows where the matrix has both (16 at 100 Hz), the mesh otherwise
         best = {}
-        for (n, h, topo, k), r in scale.items():
-            if h == hz and k == 1 and (n not in best or topo == "router"):
+        for (n, h, topo, k, ka), r in scale.items():
+            if h == hz and k == 1 and ka == 1 and (n not in best or topo == "router"):
                 best[n] = r
         ns = sorted(best)
         if not ns:
@@ -202,12 +208,12 @@ def _figure(scale: dict, path: Path) -> None:
                  label=f"age p99, {hz:g} Hz")
         ax2.plot(ns, [(_med(r, "zenoh_baseline_us", "one_way_p50") or 0) / 1e3 for r in rs], marker=marker, color=color,
                  ls=":", label=f"bare Zenoh p50, {hz:g} Hz")
-    grouped = sorted((key, r) for key, r in scale.items() if key[3] > 1)
-    for i, ((n, hz, _topo, k), r) in enumerate(grouped):
+    grouped = sorted((key, r) for key, r in scale.items() if key[3] > 1 or key[4] > 1)
+    for i, ((n, hz, _topo, k, ka), r) in enumerate(grouped):
         ax1.scatter([n], [_med(r, "cpu_percent", "total")], marker="*", s=90, zorder=3,
                     color="tab:blue" if hz == 100.0 else "tab:red" if hz == 50.0 else "tab:green",
-                    label="total, several vehicles per sim process" if i == 0 else None)
-        ax1.annotate(f"{k}/sim, {hz:g} Hz", (n, _med(r, "cpu_percent", "total")), fontsize=6,
+                    label="total, several vehicles per process" if i == 0 else None)
+        ax1.annotate(f"{k}/sim {ka}/agent, {hz:g} Hz", (n, _med(r, "cpu_percent", "total")), fontsize=6,
                      xytext=(4, -8), textcoords="offset points")
     ax1.axhline(200, color="grey", lw=0.8)
     ax1.set_xlabel("vehicles N (N agents + N sims)")

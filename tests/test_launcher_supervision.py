@@ -113,7 +113,7 @@ def test_mavlink_ports_follow_px4_and_never_collide():
 
 
 def test_pinned_vehicles_share_a_cpu_with_their_sim_and_spread_over_the_cpus():
-    from launcher.launch import sim_groups, sim_process_name, vehicle_cpus
+    from launcher.launch import agent_groups, process_name, sim_groups, sim_process_name, vehicle_cpus
 
     cpus = [0, 1, 2, 3]
     assert [vehicle_cpus([v], cpus) for v in (1, 2, 4, 5)] == [{0}, {1}, {3}, {0}]
@@ -125,6 +125,9 @@ def test_pinned_vehicles_share_a_cpu_with_their_sim_and_spread_over_the_cpus():
     assert sim_groups(vehicles, 2, n_cpus=2) == [[2, 4], [3]]  # pinned: a process's vehicles share their CPU
     assert sim_process_name([2, 3]) == "sims-2-3" and sim_process_name([2, 4]) == "sims-2+4"
     assert sim_process_name([1, 3, 5]) == "sims-1+3+5" and sim_process_name([7]) == "sim-7"
+    assert agent_groups(vehicles, 3) == [[1, 2, 3], [4]]  # a virtual leader has an agent
+    assert agent_groups(vehicles, 2, n_cpus=2) == [[1, 3], [2, 4]]
+    assert process_name("agent", [1, 2, 3]) == "agents-1-3" and process_name("agent", [4]) == "agent-4"
 
 
 def test_spawn_confines_a_child_and_all_its_threads_to_the_given_cpus(tmp_path):

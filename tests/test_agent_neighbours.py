@@ -108,6 +108,30 @@ def test_lost_action_and_rejoin(action, mode):
     assert f.tracking_error(3) < 0.3
 
 
+@pytest.mark.parametrize("action", ["hold", "land"])
+def test_a_parent_back_before_the_lost_action_is_acknowledged_still_rejoins(action):
+    """The link believes a mode change once the autopilot acknowledges it. A parent back before that ack must not be
+    taken for "the vehicle is still in OFFBOARD": the agent waits for the ack, then asks for OFFBOARD again. (A CI
+    run of test_hostile_live, whose flood makes vehicle 3's only parent flicker between lost and back, ended with
+    vehicle 3 in READY and failsafe mode:AUTO.LOITER.)"""
+    f = Fleet(overrides=[f"comms.lost_action={action}"])
+    f.fly_to_formation()
+    a3, px = f.agents[3], f.px[3]
+    held, real_ack = [], px.ack
+    px.ack = lambda cmd, result: held.append((cmd, result))  # the autopilot's answers are late
+    f.frozen.add(2)
+    f.run_until(lambda: a3.degraded is not None, 2.0)
+    f.frozen.clear()  # back before the lost action's ack
+    f.run(0.1)
+    assert px.mode != "OFFBOARD" and held  # the vehicle did change mode; the agent has not heard so yet
+    px.ack = real_ack
+    for cmd, result in held:
+        real_ack(cmd, result)
+    f.run(3.0)
+    assert (a3.phase, a3.failsafe, a3.degraded, a3.link.mode_name) == ("FORMATION", None, None, "OFFBOARD")
+    assert px.mode == "OFFBOARD"
+
+
 def test_liveliness_delete_triggers_lost_action_at_once():
     f = Fleet()
     f.fly_to_formation()

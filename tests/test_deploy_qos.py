@@ -14,7 +14,7 @@ from pathlib import Path
 import pytest
 import zenoh
 
-from agent.bus import STATE_QOS, STATUS_QOS, URGENT_STATUS_QOS, ZenohBus, zenoh_config
+from agent.bus import INBOX, STATE_QOS, STATUS_QOS, URGENT_STATUS_QOS, ZenohBus, zenoh_config
 from agent.clock import RunClock
 from agent.command import send_command
 from agent.loop import Agent
@@ -74,7 +74,7 @@ def test_network_keys_reach_the_zenoh_config():
 
 def test_latest_value_state_subscriber_never_grows():
     """A parent that publishes far faster than the child drains: the child keeps only the newest samples."""
-    from agent.bus import INBOX
+
 
     fleet = f"q{uuid.uuid4().hex[:6]}"
     clock = RunClock()
@@ -99,6 +99,36 @@ def test_latest_value_state_subscriber_never_grows():
             assert 0 < len(got) <= INBOX and got[-1][2] == b"last", (len(got), got[-1:])
         finally:
             parent.close()
+            child.close()
+
+
+def test_a_flood_on_one_parent_key_does_not_push_the_other_parents_samples_out():
+    """Per-parent inboxes: 2000 samples on parent 1's key, then parent 3's one sample is still there to be drained
+    (a shared inbox of INBOX samples would have lost it under the flood)."""
+    fleet = f"q{uuid.uuid4().hex[:6]}"
+    clock = RunClock()
+    with zenoh.open(zenoh_config()) as s1, zenoh.open(zenoh_config()) as s3, zenoh.open(zenoh_config()) as s4:
+        p1, p3 = ZenohBus(s1, fleet, 1, [], clock), ZenohBus(s3, fleet, 3, [], clock)
+        child = ZenohBus(s4, fleet, 4, [1, 3], clock)
+        try:
+            end = time.monotonic() + 10.0
+            while not (p1.pub_state.matching_status.matching and p3.pub_state.matching_status.matching) \
+                    and time.monotonic() < end:
+                time.sleep(0.02)
+            p3.publish_state(b"three")
+            while not any(v == 3 for v, _, _ in child._states) and time.monotonic() < end:
+                time.sleep(0.01)
+            for i in range(2000):
+                p1.publish_state(str(i).encode())
+            while not any(v == 1 for v, _, _ in child._states) and time.monotonic() < end:
+                time.sleep(0.01)
+            time.sleep(0.3)  # let the flood's tail arrive
+            got = child.drain_states()
+            assert [data for vid, _, data in got if vid == 3] == [b"three"], got
+            assert 0 < sum(1 for vid, _, _ in got if vid == 1) <= INBOX
+        finally:
+            p1.close()
+            p3.close()
             child.close()
 
 

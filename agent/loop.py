@@ -104,7 +104,6 @@ class Agent:
         self.phase = Phase.IDLE
         self.failsafe: str | None = None
         self.degraded: str | None = None  # lost_action in force
-        self._lost_cmd: int | None = None  # the MAVLink command that put the lost action in force
         self.start_t: float | None = None  # run time of formation t = 0 (pending or running)
         self.last_cmd: wire.Command | None = None
         self.ack: str | None = None
@@ -426,18 +425,16 @@ class Agent:
                 self._status_now = True
                 if self.degraded == "land":
                     link.land(now)
-                    self._lost_cmd = mav.MAV_CMD_NAV_LAND
                 else:
                     link.set_mode(AUTO_LOITER, now)
-                    self._lost_cmd = mav.MAV_CMD_DO_SET_MODE
                 self._last_ctrl_t = None
             elif self.degraded is not None and not nb.all_lost(now):
                 if self.degraded == "land" and link.landed_state == 1:
                     self._enter(Phase.LANDED, now)
                     return
-                if link.pending(self._lost_cmd):
-                    # Until the lost action is answered the link still believes OFFBOARD, where the vehicle may no
-                    # longer be: rejoining now would fly formation setpoints at a vehicle in hold.
+                if link.mode_change_pending:
+                    # Until the lost action (or the OFFBOARD asked since) is answered, `link.mode` is the mode before
+                    # it: rejoining on it would fly formation setpoints at a vehicle in hold.
                     pass
                 elif link.mode == OFFBOARD:  # back in: rejoin
                     self.degraded = None

@@ -337,6 +337,12 @@ class MavlinkLink:
     def pending(self, cmd: int) -> bool:
         return cmd in self._pending
 
+    @property
+    def mode_change_pending(self) -> bool:
+        """A mode change not yet answered: until its ack, `mode` is still the one before it (it is believed on the
+        ack, `_assume_mode`), whatever the autopilot has done meanwhile."""
+        return any(cmd in self._pending for cmd in MODE_COMMANDS)
+
     def result(self, cmd: int) -> int | None:
         """MAV_RESULT of the last `cmd` (TIMEOUT = -1, SUPERSEDED = -2), None while waiting or never sent."""
         r = self.results.get(cmd)

@@ -231,13 +231,13 @@ def run(n: int, rate_hz: float, duration_s: float, port_offset: int = 5000, log=
             "state_age_ms": age_s,
             "e2e_latency_ms": {"p50": e2e_s["p50"], "p99": e2e_s["p99"]},
             "cpu_percent": {"agent_mean": round(sum(cpu[p] for p in agents.values())
-                                                / sum(len(fleet.agent_vehicles[p]) for p in agents.values()), 2),
+                                                / sum(len(fleet.vehicles_of[p]) for p in agents.values()), 2),
                             # per simulated vehicle: a process of K vehicles counts K times its CPU / K
                             "sim_mean": round(sum(cpu[p] for p in sims.values())
-                                              / sum(fleet.sim_vehicles[p] for p in sims.values()), 2),
+                                              / sum(len(fleet.vehicles_of[p]) for p in sims.values()), 2),
                             "total": round(sum(cpu.values()), 1),
                             # the "one agent with 3 parents" target's own figure: agent CPU by its parent count
-                            "agent_by_parents": _by_parents(sc, fleet.agent_vehicles, cpu)
+                            "agent_by_parents": _by_parents(sc, {p: fleet.vehicles_of[p] for p in agents.values()}, cpu)
                             if agents_per_process == 1 else None},
             "rss_mb": {"agent_max": round(rss_a, 1), "sim_max": round(rss_s, 1)},
             "zenoh_baseline_us": {"one_way_p50": round(_pct(zlat, 0.5), 1) if zlat else None,
@@ -260,7 +260,7 @@ def run(n: int, rate_hz: float, duration_s: float, port_offset: int = 5000, log=
 
 def _by_parents(sc, agent_vehicles: dict[int, list[int]], cpu: dict[int, float]) -> dict[str, float]:
     """Mean CPU % of the agent processes of one vehicle with k parents, by k (a string: a JSON key); the leader has
-    none. agent_vehicles: the launcher's agent pid -> its vehicles (one each here)."""
+    none. agent_vehicles: agent process pid -> its vehicles (one each here)."""
     groups: dict[int, list[float]] = {}
     for pid, (vid,) in agent_vehicles.items():
         groups.setdefault(len(sc.parents(vid)), []).append(cpu[pid])

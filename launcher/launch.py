@@ -219,8 +219,7 @@ class MultiProcessFleet:
         self.clock = RunClock(opts.speed, self.epoch)
         self.operator = None
         self.children_by_role: dict[str, list] = {"router": [], "recorder": [], "sim": [], "agent": []}
-        self.sim_vehicles: dict[int, int] = {}  # sim process pid -> how many vehicles it simulates
-        self.agent_vehicles: dict[int, list[int]] = {}  # agent process pid -> the vehicles whose agents it runs
+        self.vehicles_of: dict[int, list[int]] = {}  # sim or agent process pid -> the vehicles it serves
 
     def _zenoh_args(self, member: str, vid: int | None = None) -> list[str]:
         if self.secure is None:
@@ -280,7 +279,7 @@ class MultiProcessFleet:
             child = self.sup.spawn(sim_process_name(ids), sim_argv(py, scen, ids, ports) + clock_args, env,
                                    cpus=cpus and vehicle_cpus(ids, cpus))
             self.children_by_role["sim"].append(child)
-            self.sim_vehicles[child.pid] = len(ids)
+            self.vehicles_of[child.pid] = list(ids)
         by_id = {v.id: v for v in self.sc.vehicles}
         for ids in agent_groups(self.sc.vehicles, self.opts.agents_per_process, len(cpus) if cpus else 1):
             argv = [py, "-m", "agent.main", "--scenario", scen] + clock_args
@@ -292,10 +291,10 @@ class MultiProcessFleet:
                 # one per --id (agent/main.py), a virtual leader's unused
                 for vid in ids:
                     argv += ["--mavlink", by_id[vid].mavlink or f"udpin:127.0.0.1:{ports[vid][0]}"]
-            self.children_by_role["agent"].append(self.sup.spawn(process_name("agent", ids), argv + list(
-                self.opts.extra_agent_args), env, cpus=cpus and vehicle_cpus(ids, cpus),
-                death_signal=AGENT_DEATH_SIGNAL))
-            self.agent_vehicles[self.children_by_role["agent"][-1].pid] = list(ids)
+            child = self.sup.spawn(process_name("agent", ids), argv + list(self.opts.extra_agent_args), env,
+                                   cpus=cpus and vehicle_cpus(ids, cpus), death_signal=AGENT_DEATH_SIGNAL)
+            self.children_by_role["agent"].append(child)
+            self.vehicles_of[child.pid] = list(ids)
 
     # FleetIO
     def now(self) -> float:

@@ -25,6 +25,9 @@ command). Then `formation-agent` for that vehicle is exec'd; the figure is the w
 first SET_ATTITUDE_TARGET arriving at the simulator's port (this process relays the UDP datagrams between
 the two and stamps them). Also reported: exec -> the agent's first MAVLink datagram (its process is up, the
 scenario loaded, Zenoh open). Median of --startup-runs runs.
+
+Flight (`flight`, `--flight-seconds S`, 0 to skip): one real agent with three parents in formation flight against a
+real sim, alone on the machine; its whole process's CPU, by thread, RSS and loop rate (bench/agent_flight.py).
 """
 
 from __future__ import annotations
@@ -47,6 +50,7 @@ from agent import wire
 from agent.controller import VehicleController
 from agent.formation import FormationPlan
 from agent.scenario import load_scenario
+from bench.agent_flight import flight, free_port
 from bench.scenario_gen import write
 
 VID = 8
@@ -175,12 +179,6 @@ def tick_cpu(scenario_path: Path) -> dict:
 # ----------------------------------------------------------------------------------------------- start-up
 
 
-def _free_port() -> int:
-    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
-
 def _msgid(b: bytes) -> int | None:
     if len(b) >= 10 and b[0] == 0xFD:
         return b[7] | (b[8] << 8) | (b[9] << 16)
@@ -197,7 +195,7 @@ def startup(scenario_path: Path, fleet: str) -> dict:
     from sim.testing import Client
 
     sc = load_scenario(scenario_path)
-    sim_port, relay_port, agent_port = _free_port(), _free_port(), _free_port()
+    sim_port, relay_port, agent_port = free_port(), free_port(), free_port()
     sim = subprocess.Popen([sys.executable, "-m", "sim.main", "--scenario", str(scenario_path), "--id", str(VID),
                             "--bind", f"127.0.0.1:{sim_port}", "--remote", f"127.0.0.1:{relay_port}"],
                            stderr=subprocess.DEVNULL)
@@ -282,11 +280,27 @@ def main(argv=None) -> int:
     ap = argparse.ArgumentParser(prog="python -m bench.agent", description=__doc__.splitlines()[0])
     ap.add_argument("--json", action="store_true")
     ap.add_argument("--startup-runs", type=int, default=3)
+    ap.add_argument("--flight-seconds", type=float, default=10.0,
+                    help="CPU of one agent in formation flight over this long (0: skip; bench/agent_flight.py)")
     ap.add_argument("--quick", action="store_true", help="1 repetition, short loops (a smoke test)")
     a = ap.parse_args(argv)
     global REPS, LOOP_SCALE
     if a.quick:
         REPS, LOOP_SCALE = 1, 0.05
+    try:
+        res = _measure(a)
+    except RuntimeError as e:  # a sim or agent that did not get where the measurement needs it
+        print(f"bench.agent: {e}", file=sys.stderr)
+        return 1
+    if a.json:
+        print(json.dumps(res))
+    else:
+        for k, v in res.items():
+            print(f"{k}: {v}")
+    return 0
+
+
+def _measure(a) -> dict:
     with tempfile.TemporaryDirectory() as d:
         path = Path(d) / "bench8.toml"
         fleet = f"benchagent{os.getpid()}"
@@ -296,15 +310,14 @@ def main(argv=None) -> int:
         write(tick_path, 8, rate_hz=50.0, duration_s=1.0 if a.quick else 6.0, fleet=fleet)
         res["tick_cpu_us"] = tick_cpu(tick_path)
         runs = [startup(path, fleet) for _ in range(a.startup_runs)]
+        if a.flight_seconds > 0:
+            flight_path = Path(d) / "flight8.toml"
+            write(flight_path, 8, rate_hz=50.0, duration_s=600.0, fleet=fleet)
+            res["flight"] = flight(flight_path, 1.0 if a.quick else a.flight_seconds)
     res["startup_to_first_setpoint_s"] = round(statistics.median(r["to_first_setpoint_s"] for r in runs), 3)
     res["startup_to_first_mavlink_s"] = round(statistics.median(r["to_first_mavlink_s"] for r in runs), 3)
     res["startup_runs"] = [round(r["to_first_setpoint_s"], 3) for r in runs]
-    if a.json:
-        print(json.dumps(res))
-    else:
-        for k, v in res.items():
-            print(f"{k}: {v}")
-    return 0
+    return res
 
 
 if __name__ == "__main__":

@@ -26,12 +26,18 @@ def test_inproc_shape(workers):
 
 
 def test_agent_shape():
-    r = _run("bench.agent", "--startup-runs", "1", "--quick")
+    r = _run("bench.agent", "--startup-runs", "1", "--quick", timeout=120.0)
     for k in ("control_law_us", "state_encode_us", "state_decode_us", "setpoint_encode_us",
               "startup_to_first_setpoint_s"):
         assert isinstance(r[k], float) and r[k] > 0, k
     assert set(r["tick_cpu_us"]) == {"back_to_back", "after_1ms", "after_10ms", "after_10ms_spinning"}
     assert all(isinstance(v, float) and v > 0 for v in r["tick_cpu_us"].values())
+    # one agent flew in formation on its three parents' states, and its threads' CPU adds up
+    f = r["flight"]
+    assert set(f) == {"seconds", "parents", "rate_hz", "cpu_percent", "cpu_percent_by_thread", "rss_mb"}
+    assert f["parents"] == 3 and f["seconds"] >= 1.0 and 45.0 < f["rate_hz"] < 55.0 and 0 < f["rss_mb"] < 200
+    assert f["cpu_percent_by_thread"]["main"] > 0
+    assert abs(sum(f["cpu_percent_by_thread"].values()) - f["cpu_percent"]) < 0.1
 
 
 @pytest.mark.parametrize("n,topology,sims_per_process,agents_per_process,pin",

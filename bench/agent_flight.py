@@ -1,0 +1,177 @@
+"""One real agent in formation flight, alone on the machine: the CPU the issue's "one agent" target is about.
+
+`python -m bench.agent` runs it as `flight` (`--flight-seconds S`, 0 to skip). What runs:
+- a real `formation-sim` (vehicle 8 of the generated 8-vehicle scenario, 1 kHz physics, real time) and a real
+  `formation-agent` for it, meeting over MAVLink on UDP loopback (no relay between them);
+- this process, in the role of the rest of the fleet: one Zenoh session publishing the states of vehicle 8's
+  three parents (4, 6, 7) at the control rate, at their slots (the scenario's centre is static), with the wire
+  format and Zenoh QoS the agents use (a `ZenohBus` for each); and the operator's `takeoff` and `start`.
+The agent takes off, starts the formation, then its whole process's CPU (every thread: `/proc/<pid>/task/*/
+schedstat`, ns) is read over S seconds of formation flight, after 3 s for the transient. Also reported: the
+same by thread name (the main thread is "main"), its RSS and the loop's rate from its status.
+
+Unlike `bench.scale`'s `agent_by_parents`, no other agent or sim shares the machine: this is the figure for an
+agent onboard its companion computer. The parents' publishers (this process) and the sim are on the same two
+cores; the agent is the only control loop.
+"""
+
+from __future__ import annotations
+
+import socket
+import subprocess
+import sys
+import threading
+import time
+from collections import Counter
+from pathlib import Path
+
+from agent import wire
+from agent.bus import ZenohBus, cmd_key, status_key, zenoh_config
+from agent.clock import RunClock
+from agent.formation import FormationPlan
+from agent.scenario import load_scenario
+
+VID = 8
+WARMUP_S = 3.0
+
+
+def free_port() -> int:
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def thread_cpu_ns(pid: int) -> dict[int, tuple[str, int]]:
+    """tid -> (thread name, CPU ns so far) of every thread of pid; the main thread is named "main"."""
+    out = {}
+    for task in Path(f"/proc/{pid}/task").iterdir():
+        try:
+            ns = int((task / "schedstat").read_text().split()[0])
+            name = "main" if int(task.name) == pid else (task / "comm").read_text().strip()
+        except (OSError, ValueError, IndexError):
+            continue  # a thread that ended meanwhile
+        out[int(task.name)] = (name, ns)
+    return out
+
+
+def _rss_mb(pid: int) -> float:
+    for line in Path(f"/proc/{pid}/status").read_text().splitlines():
+        if line.startswith("VmRSS:"):
+            return int(line.split()[1]) / 1024.0
+    return 0.0
+
+
+class _Parents:
+    """The parents' state streams at the control rate (a thread), each through its own ZenohBus."""
+
+    def __init__(self, session, sc, parents: list[int], clock: RunClock, rate_hz: float):
+        self.buses = [ZenohBus(session, sc.fleet, p, (), clock) for p in parents]
+        self.encoders = [wire.StateEncoder(p) for p in parents]
+        plan = FormationPlan(sc)
+        self.slots = [plan.desired(p, 0.0) for p in parents]
+        self.clock, self.period_s = clock, 1.0 / rate_hz
+        self.stop = threading.Event()
+        self.thread = threading.Thread(target=self._run, name="parents", daemon=True)
+
+    def _run(self) -> None:
+        t_next = self.clock.now()
+        while not self.stop.is_set():
+            for bus, enc, (p, v, a) in zip(self.buses, self.encoders, self.slots, strict=True):
+                bus.publish_state(enc.encode(self.clock.now(), tuple(p), tuple(v), tuple(a), "FORMATION"))
+            t_next += self.period_s
+            self.stop.wait(max(0.0, t_next - self.clock.now()))
+
+    def __enter__(self):
+        self.thread.start()
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.stop.set()
+        self.thread.join()
+        for bus in self.buses:
+            bus.close()
+
+
+def _wait_for(statuses: dict, pred, timeout_s: float, what: str) -> dict:
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        st = statuses.get("last")
+        if st is not None and pred(st):
+            return st
+        time.sleep(0.05)
+    st = statuses.get("last")
+    raise RuntimeError(f"the agent did not {what} within {timeout_s:g} s (last status: "
+                       f"{None if st is None else {k: st.get(k) for k in ('phase', 'mode', 'failsafe', 'degraded')}})")
+
+
+def flight(scenario_path: Path, seconds: float, agent_argv: list[str] | None = None) -> dict:
+    """One run: sim + agent processes, the parents from here; the agent's CPU over `seconds` in formation.
+    agent_argv: how to start the agent instead of `python -m agent.main` (A/B runs of another checkout)."""
+    import zenoh
+
+    sc = load_scenario(scenario_path)
+    parents = [e.parent for e in sc.parents(VID)]
+    sim_port, agent_port = free_port(), free_port()
+    procs: list[subprocess.Popen] = []
+    statuses: dict = {}
+    clock = RunClock()
+    try:
+        procs.append(subprocess.Popen(
+            [sys.executable, "-m", "sim.main", "--scenario", str(scenario_path), "--id", str(VID),
+             "--bind", f"127.0.0.1:{sim_port}", "--remote", f"127.0.0.1:{agent_port}"], stderr=subprocess.DEVNULL))
+        agent = subprocess.Popen((agent_argv or [sys.executable, "-m", "agent.main"])
+                                 + ["--scenario", str(scenario_path), "--id", str(VID),
+                                    "--mavlink", f"udpin:127.0.0.1:{agent_port}"],
+                                 stderr=subprocess.DEVNULL, stdout=subprocess.DEVNULL)
+        procs.append(agent)
+        with zenoh.open(zenoh_config(sc.network)) as zs, _Parents(zs, sc, parents, clock, sc.control.rate_hz):
+
+            def on_status(sample) -> None:
+                statuses["last"] = wire.decode_status(sample.payload.to_bytes())
+
+            sub = zs.declare_subscriber(status_key(sc.fleet, VID), on_status)
+            pub = zs.declare_publisher(cmd_key(sc.fleet), congestion_control=zenoh.CongestionControl.BLOCK)
+
+            deadline = time.monotonic() + 20.0
+            while not pub.matching_status.matching and time.monotonic() < deadline:
+                time.sleep(0.02)
+
+            def send(cmd: str, **kw) -> None:
+                now = clock.now()
+                pub.put(wire.encode_command(wire.Command(cmd, f"bench-{cmd}", now, **kw)))
+
+            _wait_for(statuses, lambda st: st.get("phase") == "IDLE" and st.get("ready"), 20.0, "report ready")
+            send("takeoff")
+            _wait_for(statuses, lambda st: st.get("phase") == "READY", 30.0, "take off")
+            send("start", start_t=clock.now() + 0.5)
+            _wait_for(statuses, lambda st: st.get("phase") == "FORMATION" and st.get("degraded") is None, 10.0,
+                      "fly in formation")
+            time.sleep(WARMUP_S)
+            t0, cpu0 = time.monotonic(), thread_cpu_ns(agent.pid)
+            time.sleep(seconds)
+            t1, cpu1 = time.monotonic(), thread_cpu_ns(agent.pid)
+            rss = _rss_mb(agent.pid)
+            st = _wait_for(statuses, lambda st: st.get("t", 0.0) > clock.now() - 1.0, 2.0, "report its status")
+            sub.undeclare()
+            pub.undeclare()
+    finally:
+        for p in procs:
+            p.terminate()
+        for p in procs:
+            try:
+                p.wait(timeout=5.0)
+            except subprocess.TimeoutExpired:
+                p.kill()
+                p.wait()
+    if st.get("phase") != "FORMATION" or st.get("degraded") is not None or st.get("failsafe") is not None:
+        raise RuntimeError(f"the agent left formation during the measurement: phase {st.get('phase')}, "
+                           f"degraded {st.get('degraded')}, failsafe {st.get('failsafe')}")
+    wall_ns = (t1 - t0) * 1e9
+    by_name: Counter[str] = Counter()
+    for tid, (name, ns) in cpu1.items():
+        by_name[name] += ns - cpu0.get(tid, (name, 0))[1]
+    total = sum(by_name.values())
+    return {"seconds": round(t1 - t0, 2), "parents": len(parents), "rate_hz": st["loop"]["rate_hz"],
+            "cpu_percent": round(100.0 * total / wall_ns, 2),
+            "cpu_percent_by_thread": {k: round(100.0 * v / wall_ns, 2) for k, v in by_name.most_common()},
+            "rss_mb": round(rss, 1)}

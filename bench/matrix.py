@@ -60,7 +60,7 @@ def run(out: Path, runs: int, only: set[str], max_n: int = 10**6, pause_s: float
     for k in range(runs):
         jobs = []
         if "agent" in only:
-            jobs.append(("agent", ["--startup-runs", "3"], 120.0))
+            jobs.append(("agent", ["--startup-runs", "3"], 180.0))
         if "inproc" in only:
             jobs += [("inproc", ["--vehicles", str(n), "--duration", str(INPROC_DURATION_S), "--workers", str(w)],
                       600.0) for n in INPROC for w in INPROC_WORKERS]
@@ -158,6 +158,11 @@ def report(path: Path, figure: Path | None) -> str:
             lines.append(f"| {k} | {_fmt(_med(agent, k), 2)} |")
         for gap in ("back_to_back", "after_1ms", "after_10ms", "after_10ms_spinning"):
             lines.append(f"| tick_cpu_us.{gap} | {_fmt(_med(agent, 'tick_cpu_us', gap), 1)} |")
+        # One agent alone, 3 parents at 50 Hz (bench/agent_flight.py): the onboard figure of the target.
+        for label, path, nd in (("flight.cpu_percent (one agent alone)", ("cpu_percent",), 2),
+                                ("flight.main_thread_percent", ("cpu_percent_by_thread", "main"), 2),
+                                ("flight.rss_mb", ("rss_mb",), 1)):
+            lines.append(f"| {label} | {_fmt(_med(agent, 'flight', *path), nd)} |")
     # One agent's CPU at 50 Hz with 3 parents (the target): the scale runs' agents with 3 parents, by fleet size
     # (runs with one agent per process only: a process of several cannot be split).
     three = {k: [r["cpu_percent"]["agent_by_parents"]["3"] for r in rs

@@ -125,6 +125,30 @@ TICK_GAPS = {"back_to_back": (0.0, False), "after_1ms": (0.001, False), "after_1
              "after_10ms_spinning": (0.01, True)}
 
 
+def tick_sections(scenario_path: Path, tmp: Path, flight_s: float) -> dict:
+    """The sections of vehicle VID's formation ticks (bench/tick_sections.py): in a lockstep fleet back to back,
+    and in a real agent process flying alone (the `flight` set-up, its CPU figure not reported: the timers add
+    their own)."""
+    from bench import tick_sections as ts
+    from launcher.inproc import InProcFleet
+    from launcher.sequence import Sequencer
+
+    sc = load_scenario(scenario_path)
+    fleet = InProcFleet(sc, scenario_path)
+    try:
+        with ts.installed(VID) as timer:
+            Sequencer(sc, fleet, poll_s=0.1).run()
+    finally:
+        fleet.close()
+    out = {"lockstep": timer.report()}
+    flight_path, report = tmp / "sections8.toml", tmp / "sections.json"
+    write(flight_path, 8, rate_hz=50.0, duration_s=600.0, fleet=sc.fleet)
+    flight(flight_path, flight_s, [sys.executable, "-m", "bench.tick_sections", "--out", str(report),
+                                   "--vid", str(VID), "--"])
+    out["real_time"] = json.loads(report.read_text())
+    return out
+
+
 def _spinner(seconds: float):
     """A function that keeps this thread busy in C for about `seconds` (calibrated here): no interpreter loop
     and no memory traffic, so what it evicts from the caches is next to nothing."""
@@ -282,6 +306,8 @@ def main(argv=None) -> int:
     ap.add_argument("--startup-runs", type=int, default=3)
     ap.add_argument("--flight-seconds", type=float, default=10.0,
                     help="CPU of one agent in formation flight over this long (0: skip; bench/agent_flight.py)")
+    ap.add_argument("--sections", action="store_true",
+                    help="also time a formation tick's sections, lockstep and real time (bench/tick_sections.py)")
     ap.add_argument("--quick", action="store_true", help="1 repetition, short loops (a smoke test)")
     a = ap.parse_args(argv)
     global REPS, LOOP_SCALE
@@ -314,6 +340,8 @@ def _measure(a) -> dict:
             flight_path = Path(d) / "flight8.toml"
             write(flight_path, 8, rate_hz=50.0, duration_s=600.0, fleet=fleet)
             res["flight"] = flight(flight_path, 1.0 if a.quick else a.flight_seconds)
+        if a.sections:
+            res["tick_sections"] = tick_sections(tick_path, Path(d), 1.0 if a.quick else max(a.flight_seconds, 5.0))
     res["startup_to_first_setpoint_s"] = round(statistics.median(r["to_first_setpoint_s"] for r in runs), 3)
     res["startup_to_first_mavlink_s"] = round(statistics.median(r["to_first_mavlink_s"] for r in runs), 3)
     res["startup_runs"] = [round(r["to_first_setpoint_s"], 3) for r in runs]

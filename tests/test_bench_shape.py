@@ -26,7 +26,7 @@ def test_inproc_shape(workers):
 
 
 def test_agent_shape():
-    r = _run("bench.agent", "--startup-runs", "1", "--quick", timeout=120.0)
+    r = _run("bench.agent", "--startup-runs", "1", "--quick", "--sections", timeout=180.0)
     for k in ("control_law_us", "state_encode_us", "state_decode_us", "setpoint_encode_us",
               "startup_to_first_setpoint_s"):
         assert isinstance(r[k], float) and r[k] > 0, k
@@ -38,6 +38,15 @@ def test_agent_shape():
     assert f["parents"] == 3 and f["seconds"] >= 1.0 and 45.0 < f["rate_hz"] < 55.0 and 0 < f["rss_mb"] < 200
     assert f["cpu_percent_by_thread"]["main"] > 0
     assert abs(sum(f["cpu_percent_by_thread"].values()) - f["cpu_percent"]) < 0.1
+    # the tick's sections, in the lockstep fleet (memory transports) and in the real process (UDP, Zenoh)
+    for where, transport, other in (("lockstep", "memory", "UDP"), ("real_time", "UDP", "memory")):
+        sec = r["tick_sections"][where]
+        us = sec["us_per_tick"]
+        assert sec["ticks"] > 10 and us["tick"] > 0 and us["controller (the control law)"] > 0, where
+        assert f"link.poll: transport recv ({transport})" in us and f"link.poll: transport recv ({other})" not in us
+        top = ("link.poll", "states: decoded and checked", "controller (the control law)", "setpoint sent",
+               "own state published")
+        assert sum(us[k] for k in top) <= us["tick"] * 1.01, where  # sections inside the tick, not beside it
 
 
 @pytest.mark.parametrize("n,topology,sims_per_process,agents_per_process,pin",

@@ -145,6 +145,8 @@ def tick_sections(scenario_path: Path, tmp: Path, flight_s: float) -> dict:
     write(flight_path, 8, rate_hz=50.0, duration_s=600.0, fleet=sc.fleet)
     flight(flight_path, flight_s, [sys.executable, "-m", "bench.tick_sections", "--out", str(report),
                                    "--vid", str(VID), "--"])
+    if not report.exists():
+        raise RuntimeError("the agent under bench.tick_sections exited without writing its sections")
     out["real_time"] = json.loads(report.read_text())
     return out
 

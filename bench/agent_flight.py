@@ -30,6 +30,7 @@ from agent.bus import ZenohBus, cmd_key, status_key, zenoh_config
 from agent.clock import RunClock
 from agent.formation import FormationPlan
 from agent.scenario import load_scenario
+from bench.scale import rss_mb
 
 VID = 8
 WARMUP_S = 3.0
@@ -52,13 +53,6 @@ def thread_cpu_ns(pid: int) -> dict[int, tuple[str, int]]:
             continue  # a thread that ended meanwhile
         out[int(task.name)] = (name, ns)
     return out
-
-
-def _rss_mb(pid: int) -> float:
-    for line in Path(f"/proc/{pid}/status").read_text().splitlines():
-        if line.startswith("VmRSS:"):
-            return int(line.split()[1]) / 1024.0
-    return 0.0
 
 
 class _Parents:
@@ -150,7 +144,7 @@ def flight(scenario_path: Path, seconds: float, agent_argv: list[str] | None = N
             t0, cpu0 = time.monotonic(), thread_cpu_ns(agent.pid)
             time.sleep(seconds)
             t1, cpu1 = time.monotonic(), thread_cpu_ns(agent.pid)
-            rss = _rss_mb(agent.pid)
+            rss = rss_mb(agent.pid)
             st = _wait_for(statuses, lambda st: st.get("t", 0.0) > clock.now() - 1.0, 2.0, "report its status")
             sub.undeclare()
             pub.undeclare()

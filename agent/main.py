@@ -111,7 +111,7 @@ def main(argv: list[str] | None = None) -> int:
             links.append(link)
 
         stopped = stop_on_signals(signal.SIGINT, signal.SIGTERM)
-        agents, buses = [], []
+        agents = []
         for vehicle, cfg, link in zip(vehicles, cfgs, links, strict=True):
             try:
                 session = zenoh.open(cfg)
@@ -119,7 +119,6 @@ def main(argv: list[str] | None = None) -> int:
                 return _fail(f"cannot open the Zenoh session: {str(exc).splitlines()[0] if str(exc) else exc}", 1)
             stack.enter_context(session)
             bus = ZenohBus(session, sc.fleet, vehicle.id, [e.parent for e in sc.parents(vehicle.id)], clock)
-            buses.append(bus)
             agents.append(Agent(sc, vehicle.id, bus, clock, link, on_exit=args.on_exit))
         try:
             run_agents(agents, stopped)
@@ -130,8 +129,8 @@ def main(argv: list[str] | None = None) -> int:
             # every thread's stack to stderr (the run folder's agent log) and _exit(1).
             faulthandler.dump_traceback_later(SHUTDOWN_WATCHDOG_S, exit=True)
             shutdown_agents(agents)
-            for bus in buses:
-                bus.close()
+            for a in agents:
+                a.bus.close()
     faulthandler.cancel_dump_traceback_later()
     return 0
 

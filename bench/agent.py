@@ -50,8 +50,10 @@ from agent import wire
 from agent.controller import VehicleController
 from agent.formation import FormationPlan
 from agent.scenario import load_scenario
-from bench.agent_flight import flight, free_port
+from bench.agent_flight import flight
 from bench.scenario_gen import write
+from launcher.launch import sim_argv
+from sim.testing import free_udp_port
 
 VID = 8
 LOOP_SCALE = 1.0
@@ -221,9 +223,8 @@ def startup(scenario_path: Path, fleet: str) -> dict:
     from sim.testing import Client
 
     sc = load_scenario(scenario_path)
-    sim_port, relay_port, agent_port = free_port(), free_port(), free_port()
-    sim = subprocess.Popen([sys.executable, "-m", "sim.main", "--scenario", str(scenario_path), "--id", str(VID),
-                            "--bind", f"127.0.0.1:{sim_port}", "--remote", f"127.0.0.1:{relay_port}"],
+    sim_port, relay_port, agent_port = free_udp_port(), free_udp_port(), free_udp_port()
+    sim = subprocess.Popen(sim_argv(sys.executable, str(scenario_path), [VID], {VID: (relay_port, sim_port)}),
                            stderr=subprocess.DEVNULL)
     sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
     sock.bind(("127.0.0.1", relay_port))

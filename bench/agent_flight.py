@@ -17,7 +17,6 @@ cores; the agent is the only control loop.
 
 from __future__ import annotations
 
-import socket
 import subprocess
 import sys
 import threading
@@ -31,15 +30,11 @@ from agent.clock import RunClock
 from agent.formation import FormationPlan
 from agent.scenario import load_scenario
 from bench.scale import rss_mb
+from launcher.launch import sim_argv
+from sim.testing import free_udp_port
 
 VID = 8
 WARMUP_S = 3.0
-
-
-def free_port() -> int:
-    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
 
 
 def thread_cpu_ns(pid: int) -> dict[int, tuple[str, int]]:
@@ -105,14 +100,13 @@ def flight(scenario_path: Path, seconds: float, agent_argv: list[str] | None = N
 
     sc = load_scenario(scenario_path)
     parents = [e.parent for e in sc.parents(VID)]
-    sim_port, agent_port = free_port(), free_port()
+    sim_port, agent_port = free_udp_port(), free_udp_port()
     procs: list[subprocess.Popen] = []
     statuses: dict = {}
     clock = RunClock()
     try:
-        procs.append(subprocess.Popen(
-            [sys.executable, "-m", "sim.main", "--scenario", str(scenario_path), "--id", str(VID),
-             "--bind", f"127.0.0.1:{sim_port}", "--remote", f"127.0.0.1:{agent_port}"], stderr=subprocess.DEVNULL))
+        sim = sim_argv(sys.executable, str(scenario_path), [VID], {VID: (agent_port, sim_port)})
+        procs.append(subprocess.Popen(sim, stderr=subprocess.DEVNULL))
         agent = subprocess.Popen((agent_argv or [sys.executable, "-m", "agent.main"])
                                  + ["--scenario", str(scenario_path), "--id", str(VID),
                                     "--mavlink", f"udpin:127.0.0.1:{agent_port}"],

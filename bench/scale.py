@@ -223,6 +223,11 @@ def run(n: int, rate_hz: float, duration_s: float, port_offset: int = 5000, log=
         zrows = json.loads(zfile.read_text()) if zfile.exists() else []
         zlat = [lat * 1e6 for t, lat in zrows if wall0 <= t <= wall1]
         age_s, e2e_s = hist_stats_ms(age), hist_stats_ms(e2e)
+
+        def per_vehicle(pids) -> float:
+            pids = list(pids)
+            return round(sum(cpu[p] for p in pids) / sum(len(fleet.vehicles_of[p]) for p in pids), 2)
+
         res = {
             "vehicles": n, "rate_hz": rate_hz, "duration_s": duration_s,
             "achieved_rate_hz": {"min": round(min(rates), 2) if rates else None,
@@ -230,11 +235,8 @@ def run(n: int, rate_hz: float, duration_s: float, port_offset: int = 5000, log=
             "deadline_miss_fraction": round(misses / (ticks + misses), 5) if ticks + misses else None,
             "state_age_ms": age_s,
             "e2e_latency_ms": {"p50": e2e_s["p50"], "p99": e2e_s["p99"]},
-            "cpu_percent": {"agent_mean": round(sum(cpu[p] for p in agents.values())
-                                                / sum(len(fleet.vehicles_of[p]) for p in agents.values()), 2),
-                            # per simulated vehicle: a process of K vehicles counts K times its CPU / K
-                            "sim_mean": round(sum(cpu[p] for p in sims.values())
-                                              / sum(len(fleet.vehicles_of[p]) for p in sims.values()), 2),
+            # per vehicle: a process of K vehicles counts K times its CPU / K
+            "cpu_percent": {"agent_mean": per_vehicle(agents.values()), "sim_mean": per_vehicle(sims.values()),
                             "total": round(sum(cpu.values()), 1),
                             # the "one agent with 3 parents" target's own figure: agent CPU by its parent count
                             "agent_by_parents": _by_parents(sc, {p: fleet.vehicles_of[p] for p in agents.values()}, cpu)

@@ -41,16 +41,11 @@ from pathlib import Path
 
 from pymavlink.dialects.v20 import common as mav
 
+from sim.testing import free_udp_port
 from tests.procutil import kill_all, pids_with
 
 ROOT = Path(__file__).resolve().parents[1]
 SUBNET = "10.77.0"  # /24, only inside the namespaces of a NetLab
-
-
-def free_udp_port() -> int:
-    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
 
 
 # ------------------------------------------------------------------------------------------------- MAVLink tap

@@ -5,7 +5,6 @@ from __future__ import annotations
 
 import os
 import signal
-import socket
 import subprocess
 import sys
 import threading
@@ -19,6 +18,7 @@ from agent import wire
 from agent.clock import RunClock
 from agent.command import send_command
 from agent.mavlink_transport import open_transport
+from sim.testing import free_udp_port
 from tests.test_agent_fakepx4 import FakePX4
 
 SCEN = """
@@ -51,12 +51,6 @@ to = 2
 from = 2
 to = 3
 """
-
-
-def free_udp_port() -> int:
-    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
 
 
 @pytest.fixture

@@ -18,6 +18,7 @@ from agent import wire
 from agent.clock import ManualClock, OffsetEstimator, RunClock, clock_from_args
 from agent.scenario import load_scenario
 from launcher.sequence import RunAborted, Sequencer, StartRefused
+from sim.testing import free_udp_port
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -217,14 +218,6 @@ def test_tries_while_nobody_silent_is_heard_from_do_not_count(tmp_path):
 # ------------------------------------------------------------------------------------------- processes
 
 
-def _free_udp() -> int:
-    import socket
-
-    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
-
 @pytest.mark.slow
 def test_offset_process_is_measured_and_its_children_refuse_start(tmp_path):
     """Vehicle 1 (virtual leader) runs 250 ms ahead; 2 (its child) measures it and refuses `start`,
@@ -235,7 +228,7 @@ def test_offset_process_is_measured_and_its_children_refuse_start(tmp_path):
 
     fleet = f"ts{uuid.uuid4().hex[:8]}"
     path = tmp_path / "s.toml"
-    path.write_text(SCEN.format(fleet=fleet, bound=20.0, port2=_free_udp(), port3=_free_udp()))
+    path.write_text(SCEN.format(fleet=fleet, bound=20.0, port2=free_udp_port(), port3=free_udp_port()))
     env = {**os.environ, "PYTHONPATH": str(ROOT), "PYTHONUNBUFFERED": "1"}
     env.pop("FORMATION_CLOCK_OFFSET_S", None)
     procs = []

@@ -53,7 +53,7 @@ from agent.scenario import load_scenario
 from bench.agent_flight import flight
 from bench.scenario_gen import write
 from launcher.launch import sim_argv
-from sim.testing import free_udp_port
+from sim.ports import free_udp_port
 
 VID = 8
 LOOP_SCALE = 1.0

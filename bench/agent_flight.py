@@ -31,7 +31,7 @@ from agent.formation import FormationPlan
 from agent.scenario import load_scenario
 from bench.scale import rss_mb
 from launcher.launch import sim_argv
-from sim.testing import free_udp_port
+from sim.ports import free_udp_port
 
 VID = 8
 WARMUP_S = 3.0

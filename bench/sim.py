@@ -31,7 +31,8 @@ from pathlib import Path
 from pymavlink.dialects.v20 import common as mavlink
 
 from sim.config import Model, SimConfig
-from sim.testing import Client, Harness, free_udp_port, level_q
+from sim.ports import free_udp_port
+from sim.testing import Client, Harness, level_q
 
 HOVER = Model().hover_thrust
 SCENARIO = """

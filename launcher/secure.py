@@ -38,6 +38,7 @@ from pathlib import Path
 
 from agent.signals import stop_on_signals
 from launcher import keys
+from sim import ports
 
 ALL_MESSAGES = ("put", "delete", "declare_subscriber", "query", "declare_queryable", "reply",
                 "liveliness_token", "declare_liveliness_subscriber", "liveliness_query")
@@ -186,10 +187,9 @@ def write_config(path: str | Path, cfg: dict) -> Path:
 
 
 def free_port() -> int:
-    """A TCP port free on 127.0.0.1 now (the router binds it moments later)."""
-    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
+    """A TCP port free on 127.0.0.1 now, below the ephemeral range, so that nothing else takes it before the
+    router binds it moments later (sim.ports)."""
+    return ports.free_port(socket.SOCK_STREAM)
 
 
 def fleet_parents(scenario) -> dict[int, list[int]]:

@@ -7,7 +7,6 @@ a ManualClock and the client end of an in-memory pipe, and steps time explicitly
 from __future__ import annotations
 
 import math
-import socket
 
 from pymavlink.dialects.v20 import common as mavlink
 
@@ -100,8 +99,3 @@ def level_q(yaw_ned_rad: float = 0.0):
     return (math.cos(yaw_ned_rad / 2), 0.0, 0.0, math.sin(yaw_ned_rad / 2))
 
 
-def free_udp_port() -> int:
-    """A UDP port on 127.0.0.1 free right now (the OS picks it)."""
-    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]

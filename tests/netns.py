@@ -41,7 +41,7 @@ from pathlib import Path
 
 from pymavlink.dialects.v20 import common as mav
 
-from sim.testing import free_udp_port
+from sim.ports import free_udp_port
 from tests.procutil import kill_all, pids_with
 
 ROOT = Path(__file__).resolve().parents[1]

@@ -18,7 +18,7 @@ from agent import wire
 from agent.clock import RunClock
 from agent.command import send_command
 from agent.mavlink_transport import open_transport
-from sim.testing import free_udp_port
+from sim.ports import free_udp_port
 from tests.test_agent_fakepx4 import FakePX4
 
 SCEN = """

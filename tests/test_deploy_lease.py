@@ -22,6 +22,8 @@ from pathlib import Path
 import pytest
 import zenoh
 
+from sim.ports import free_port
+
 ROOT = Path(__file__).resolve().parents[1]
 DEPLOY = ROOT / "deploy"
 
@@ -33,12 +35,6 @@ with zenoh.open(zenoh.Config.from_file(sys.argv[1])) as s:
     while True:
         time.sleep(1)
 """
-
-
-def _free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
 
 
 def _localised(name: str, port: int, tmp_path: Path) -> Path:
@@ -64,7 +60,7 @@ def test_shipped_configs_parse_with_sub_second_leases():
 
 @pytest.mark.slow
 def test_a_frozen_vehicle_is_detected_in_under_a_second(tmp_path):
-    port = _free_port()
+    port = free_port(socket.SOCK_STREAM)
     router_cfg = _localised("zenoh-router.json5", port, tmp_path)
     client_cfg = _localised("zenoh-wifi-client.json5", port, tmp_path)
     key = f"formation/l{uuid.uuid4().hex[:8]}/vehicle/7/alive"

@@ -14,7 +14,7 @@ from pathlib import Path
 import pytest
 from pymavlink.dialects.v20 import common as mavlink
 
-from sim.testing import free_udp_port
+from sim.ports import free_udp_port
 from tests.procutil import pids_with
 
 ROOT = Path(__file__).resolve().parents[1]

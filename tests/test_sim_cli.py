@@ -14,7 +14,7 @@ import pytest
 from pymavlink.dialects.v20 import common as mavlink
 
 from sim.config import SimConfigError, parse_sim_config
-from sim.testing import free_udp_port
+from sim.ports import free_udp_port
 
 GOOD = """
 name = "t"

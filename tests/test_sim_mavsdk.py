@@ -29,7 +29,7 @@ from mavsdk.plugins.offboard import (  # noqa: E402
 from mavsdk.plugins.telemetry import FlightMode, LandedState, Telemetry  # noqa: E402
 
 from sim.config import Model  # noqa: E402
-from sim.testing import free_udp_port  # noqa: E402
+from sim.ports import free_udp_port  # noqa: E402
 
 SPEED = 2.0
 G = 9.80665

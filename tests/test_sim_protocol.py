@@ -269,7 +269,8 @@ class _RealTimeRig:
     def __init__(self):
         from sim.autopilot import SimAutopilot
         from sim.clock import ScaledWallClock
-        from sim.testing import Client, free_udp_port
+        from sim.ports import free_udp_port
+        from sim.testing import Client
         from sim.transport import UdpTransport
 
         sport, cport = free_udp_port(), free_udp_port()

@@ -18,7 +18,7 @@ from agent import wire
 from agent.clock import ManualClock, OffsetEstimator, RunClock, clock_from_args
 from agent.scenario import load_scenario
 from launcher.sequence import RunAborted, Sequencer, StartRefused
-from sim.testing import free_udp_port
+from sim.ports import free_udp_port
 
 ROOT = Path(__file__).resolve().parents[1]
 

@@ -52,6 +52,7 @@ from agent.formation import FormationPlan
 from agent.scenario import load_scenario
 from bench.agent_flight import flight
 from bench.scenario_gen import write
+from launcher.argtypes import at_least
 from launcher.launch import sim_argv
 from sim.ports import free_udp_port
 
@@ -306,8 +307,8 @@ def startup(scenario_path: Path, fleet: str) -> dict:
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(prog="python -m bench.agent", description=__doc__.splitlines()[0])
     ap.add_argument("--json", action="store_true")
-    ap.add_argument("--startup-runs", type=int, default=3)
-    ap.add_argument("--flight-seconds", type=float, default=10.0,
+    ap.add_argument("--startup-runs", type=at_least(1), default=3)
+    ap.add_argument("--flight-seconds", type=at_least(0.0, float), default=10.0,
                     help="CPU of one agent in formation flight over this long (0: skip; bench/agent_flight.py)")
     ap.add_argument("--sections", action="store_true",
                     help="also time a formation tick's sections, lockstep and real time (bench/tick_sections.py)")

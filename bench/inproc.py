@@ -19,9 +19,12 @@ import tempfile
 import time
 from pathlib import Path
 
+from launcher.argtypes import at_least, positive
+
 from agent.scenario import load_scenario
 from bench.scenario_gen import write
 from launcher.inproc import make_fleet
+from launcher.launch import MAX_ID
 from launcher.sequence import Sequencer
 from sim import kernel
 
@@ -53,16 +56,13 @@ def run(n: int, duration_s: float, rate_hz: float, use_numba: bool | None = None
 
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(prog="python -m bench.inproc")
-    ap.add_argument("--vehicles", type=int, default=16)
-    ap.add_argument("--duration", type=float, default=20.0, help="formation phase, s (plus take-off/landing)")
-    ap.add_argument("--rate", type=float, default=50.0, help="control rate, Hz")
+    ap.add_argument("--vehicles", type=at_least(1, hi=MAX_ID), default=16)
+    ap.add_argument("--duration", type=positive(), default=20.0, help="formation phase, s (plus take-off/landing)")
+    ap.add_argument("--rate", type=at_least(1.0, float, 1000.0), default=50.0, help="control rate, Hz")
     ap.add_argument("--no-numba", action="store_true", help="plain-Python kernel (default: numba if importable)")
-    ap.add_argument("--workers", type=int, default=1, help="processes the vehicles are split over (default 1)")
+    ap.add_argument("--workers", type=at_least(1), default=1, help="processes the vehicles are split over (default 1)")
     ap.add_argument("--json", action="store_true")
     args = ap.parse_args(argv)
-    if args.workers < 1:
-        print(f"python -m bench.inproc: error: --workers must be >= 1, got {args.workers}", file=sys.stderr)
-        return 2
     res = run(args.vehicles, args.duration, args.rate, False if args.no_numba else None, args.workers)
     print(json.dumps(res) if args.json else
           f"{res['vehicles']} vehicles: {res['sim_seconds']} s simulated in {res['wall_seconds']} s wall "

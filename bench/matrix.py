@@ -21,6 +21,8 @@ import sys
 import time
 from pathlib import Path
 
+from launcher.argtypes import at_least, names
+
 # (vehicles, control rate Hz, Zenoh topology, simulated vehicles per sim process, agents per agent process): the
 # peer mesh where it is the launcher's default, one router where the mesh's N^2 links cost more than the extra hop
 # (16 at 100 Hz is measured both ways). One sim and one agent process per vehicle (PX4 SITL's shape) everywhere,
@@ -35,6 +37,7 @@ SCALE_WINDOW_S = 10.0
 INPROC = [1, 16, 64]
 INPROC_WORKERS = [1, 2]
 INPROC_DURATION_S = 10.0
+BENCHES = ("agent", "inproc", "scale")  # what `run --only` may name
 
 
 def _load1() -> float:
@@ -106,8 +109,43 @@ def _router(rs: list[dict]) -> str:
     return "" if r is None else f" (router {r:.1f})"
 
 
+class RowsError(ValueError):
+    """A rows file that cannot be read or parsed (the message names the file and the line)."""
+
+
 def load_rows(path: Path) -> list[dict]:
-    return [json.loads(line) for line in path.read_text().splitlines() if line.strip()]
+    try:
+        text = path.read_text()
+    except OSError as e:
+        raise RowsError(f"{path}: {e.strerror or e}") from None
+    rows = []
+    for i, line in enumerate(text.splitlines(), 1):
+        if not line.strip():
+            continue
+        try:
+            row = json.loads(line)
+        except ValueError:
+            row = None
+        if not _is_row(row):
+            raise RowsError(f"{path}: line {i} is not a row of bench.matrix run")
+        rows.append(row)
+    if not rows:
+        raise RowsError(f"{path}: no rows")
+    return rows
+
+
+# What `report` reads of a row (as `_one` writes it) and of each benchmark's result.
+_RESULT_KEYS = {"scale": ("vehicles", "rate_hz"), "inproc": ("vehicles",), "agent": ()}
+
+
+def _is_row(row) -> bool:
+    if not (isinstance(row, dict) and row.get("bench") in BENCHES and isinstance(row.get("args"), list)
+            and isinstance(row.get("load1"), int | float) and isinstance(row.get("t"), str)):
+        return False
+    if "result" in row:
+        res = row["result"]
+        return isinstance(res, dict) and all(isinstance(res.get(k), int | float) for k in _RESULT_KEYS[row["bench"]])
+    return isinstance(row.get("error"), str)
 
 
 def report(path: Path, figure: Path | None) -> str:
@@ -240,18 +278,28 @@ def main(argv=None) -> int:
     sub = ap.add_subparsers(dest="cmd", required=True)
     r = sub.add_parser("run")
     r.add_argument("--out", type=Path, required=True)
-    r.add_argument("--runs", type=int, default=3)
-    r.add_argument("--only", default="agent,inproc,scale")
-    r.add_argument("--max-n", type=int, default=10**6, help="skip scale configurations above N vehicles")
-    r.add_argument("--pause", type=float, default=0.0, help="idle seconds before each run (cool-down)")
+    r.add_argument("--runs", type=at_least(1), default=3)
+    r.add_argument("--only", type=names(BENCHES), default=set(BENCHES))
+    r.add_argument("--max-n", type=at_least(1), default=10**6, help="skip scale configurations above N vehicles")
+    r.add_argument("--pause", type=at_least(0.0, float), default=0.0, help="idle seconds before each run (cool-down)")
     p = sub.add_parser("report")
     p.add_argument("file", type=Path)
     p.add_argument("--figure", type=Path)
     a = ap.parse_args(argv)
     if a.cmd == "run":
-        run(a.out, a.runs, set(a.only.split(",")), a.max_n, a.pause)
-    else:
+        try:  # rows are appended after each run: find out now, not after the first measurement, if they cannot be
+            with open(a.out, "a"):
+                pass
+        except OSError as e:
+            print(f"python -m bench.matrix: error: --out {a.out}: {e.strerror or e}", file=sys.stderr)
+            return 2
+        run(a.out, a.runs, a.only, a.max_n, a.pause)
+        return 0
+    try:
         print(report(a.file, a.figure))
+    except RowsError as e:
+        print(f"python -m bench.matrix: error: {e}", file=sys.stderr)
+        return 2
     return 0
 
 

@@ -17,6 +17,8 @@ import sys
 import time
 from pathlib import Path
 
+from launcher.argtypes import positive
+
 ROOT = Path(__file__).resolve().parents[1]
 
 RUNS = [
@@ -53,10 +55,11 @@ def fmt(x, digits=3):
 
 
 def main(argv=None) -> int:
-    ap = argparse.ArgumentParser()
+    ap = argparse.ArgumentParser(prog="python -m bench.paper")
     ap.add_argument("--inproc", action="store_true")
-    ap.add_argument("--speed", type=float, default=1.0)
-    ap.add_argument("--only", nargs="*")
+    ap.add_argument("--speed", type=positive(50.0), default=1.0, help="run-clock speed (formation launch's bound)")
+    ap.add_argument("--only", nargs="*", choices=[name for name, _, _ in RUNS], metavar="RUN",
+                    help=f"only these runs: {', '.join(name for name, _, _ in RUNS)}")
     ap.add_argument("--out", default="runs/paper")
     ap.add_argument("--doc", default="docs/PAPER.md")
     args = ap.parse_args(argv)

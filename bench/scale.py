@@ -37,7 +37,8 @@ from pathlib import Path
 
 from agent.formation import FormationPlan
 from bench.scenario_gen import write
-from launcher.launch import LaunchError, LaunchOptions, MultiProcessFleet, prepare, router_endpoint
+from launcher.argtypes import at_least, positive
+from launcher.launch import MAX_ID, LaunchError, LaunchOptions, MultiProcessFleet, prepare, router_endpoint
 from launcher.metrics import edge_errors_now
 from launcher.sequence import RunAborted, Sequencer
 from launcher.supervise import Supervisor
@@ -310,19 +311,20 @@ def _final_error(fleet, sc, plan, start_t: float, seconds: float) -> float | Non
 
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(prog="python -m bench.scale", description=__doc__.splitlines()[0])
-    ap.add_argument("--vehicles", type=int, default=16)
-    ap.add_argument("--rate", type=float, default=100.0, help="control rate, Hz")
-    ap.add_argument("--duration", type=float, default=20.0, help="measurement window, s")
-    ap.add_argument("--port-offset", type=int, default=5000,
+    ap.add_argument("--vehicles", type=at_least(1, hi=MAX_ID), default=16)
+    ap.add_argument("--rate", type=at_least(1.0, float, 1000.0), default=100.0, help="control rate, Hz")
+    ap.add_argument("--duration", type=positive(), default=20.0, help="measurement window, s")
+    ap.add_argument("--port-offset", type=at_least(0), default=5000,
                     help="shifts the MAVLink ports (default 5000: below the ephemeral range 32768+)")
-    ap.add_argument("--error-s", type=float, default=ERROR_S, help="formation error sampling after the window, s")
+    ap.add_argument("--error-s", type=at_least(0.0, float), default=ERROR_S,
+                    help="formation error sampling after the window, s")
     ap.add_argument("--topology", choices=("auto", "mesh", "router"), default="auto",
                     help=f"Zenoh topology: peer mesh, one router, or auto (mesh up to {ROUTER_ABOVE} vehicles)")
     ap.add_argument("--keep-logs", metavar="DIR", help="on a failed run, copy the processes' logs to DIR")
     ap.add_argument("--sim-numba", action="store_true", help="the sims' inner loop numba-compiled (the 'fast' extra)")
-    ap.add_argument("--sims-per-process", type=int, default=1, metavar="K",
+    ap.add_argument("--sims-per-process", type=at_least(1), default=1, metavar="K",
                     help="K simulated vehicles per formation-sim process (default 1: a sim per vehicle)")
-    ap.add_argument("--agents-per-process", type=int, default=1, metavar="K",
+    ap.add_argument("--agents-per-process", type=at_least(1), default=1, metavar="K",
                     help="K vehicles' agents per formation-agent process (default 1: an agent per vehicle)")
     ap.add_argument("--pin-cpus", action="store_true", help="vehicle i's agent and sim on CPU (i - 1) mod CPUs")
     ap.add_argument("--json", action="store_true")

@@ -30,6 +30,7 @@ from pathlib import Path
 
 from pymavlink.dialects.v20 import common as mavlink
 
+from launcher.argtypes import positive
 from sim.config import Model, SimConfig
 from sim.ports import free_udp_port
 from sim.testing import Client, Harness, level_q
@@ -163,14 +164,12 @@ def _stream(client: Client, seconds: float, hz: float, send) -> None:
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(prog="python -m bench.sim", description=__doc__.splitlines()[0])
     ap.add_argument("--json", action="store_true", help="print one JSON object")
-    ap.add_argument("--seconds", type=float, default=10.0, help="measurement window, s")
-    ap.add_argument("--setpoint-hz", type=float, default=50.0, help="real-time setpoint stream rate, Hz")
+    ap.add_argument("--seconds", type=positive(), default=10.0, help="measurement window, s")
+    ap.add_argument("--setpoint-hz", type=positive(1000.0), default=50.0, help="real-time setpoint stream rate, Hz")
     ap.add_argument("--setpoint", choices=("position", "attitude"), default="position",
                     help="SET_POSITION_TARGET_LOCAL_NED position hold (default) or SET_ATTITUDE_TARGET")
     ap.add_argument("--wrap", default="", help="command prefix for the sim process (profiling)")
     args = ap.parse_args(argv)
-    if not args.setpoint_hz > 0:
-        ap.error("--setpoint-hz must be > 0")
     result = {"free_running": free_running(args.seconds * 3),
               "real_time": real_time(args.seconds, args.setpoint_hz, args.setpoint, args.wrap),
               "cpus": os.cpu_count()}

@@ -23,6 +23,8 @@ import json
 import sys
 import time
 
+from launcher.argtypes import at_least
+
 # label -> (module, class or None for a module function, attribute)
 SECTIONS = {
     "tick": ("agent.loop", "Agent", "tick"),
@@ -122,7 +124,7 @@ def main(argv: list[str] | None = None) -> int:
     k = argv.index("--")
     ap = argparse.ArgumentParser(prog="python -m bench.tick_sections")
     ap.add_argument("--out", required=True)
-    ap.add_argument("--vid", type=int, required=True)
+    ap.add_argument("--vid", type=at_least(1), required=True)
     a = ap.parse_args(argv[:k])
     from agent.main import main as agent_main
 

@@ -20,6 +20,7 @@ import sys
 import time
 
 import msgpack
+from launcher.argtypes import positive
 
 from agent.signals import stop_on_signals
 
@@ -84,7 +85,7 @@ def main(argv=None) -> int:
     ap = argparse.ArgumentParser(prog="python -m bench.zenoh_pair")
     ap.add_argument("role", choices=("pub", "sub"))
     ap.add_argument("--key", required=True)
-    ap.add_argument("--rate", type=float, default=100.0)
+    ap.add_argument("--rate", type=positive(), default=100.0)
     ap.add_argument("--out")
     ap.add_argument("--connect", metavar="ENDPOINT", help="be a client of this router (default: peer mesh)")
     a = ap.parse_args(argv)

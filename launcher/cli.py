@@ -3,9 +3,11 @@
 from __future__ import annotations
 
 import argparse
+import math
 import sys
 
 from agent.scenario import ScenarioError, load_scenario
+from launcher.argtypes import at_least, positive
 
 
 def _fail(msg: str, code: int = 2) -> int:
@@ -48,6 +50,7 @@ def cmd_launch(args) -> int:
 def cmd_cmd(args) -> int:
     from agent.clock import clock_from_args
     from agent.command import send_command
+    from agent.wire import P_MAX_M
 
     network = None
     fleet = args.fleet
@@ -62,8 +65,10 @@ def cmd_cmd(args) -> int:
             target = tuple(float(x) for x in args.target.split(","))
         except ValueError:
             target = ()
-        if len(target) != 3:
+        if len(target) != 3 or not all(math.isfinite(x) for x in target):
             return _fail(f"--target: expected X,Y,Z in metres, got {args.target!r}")
+        if not all(abs(x) <= P_MAX_M for x in target):  # what every agent would refuse, silently
+            return _fail(f"--target: each coordinate must be within +-{P_MAX_M:g} m, got {args.target!r}")
     try:
         clock = clock_from_args(args.speed, args.epoch)
     except ValueError as exc:
@@ -138,11 +143,12 @@ def build_parser() -> argparse.ArgumentParser:
     cm.add_argument("--scenario", help="take the fleet name and [network] from this scenario")
     cm.add_argument("--zenoh", metavar="CONFIG", help="Zenoh JSON5 config file")
     cm.add_argument("--target", metavar="X,Y,Z", help="goto: world ENU position of the virtual leader, m")
-    cm.add_argument("--duration", type=float, help="goto: seconds for the move")
-    cm.add_argument("--start-in", type=float, default=3.0, help="start: seconds ahead of now (default 3)")
+    cm.add_argument("--duration", type=positive(9999.0), help="goto: seconds for the move")
+    cm.add_argument("--start-in", type=at_least(0.0, float), default=3.0,
+                    help="start: seconds ahead of now (default 3)")
     cm.add_argument("--to", type=_ids, help="only these vehicles act, e.g. 2,3")
     cm.add_argument("--expect", type=_ids, help="vehicles that must ack (default: every live agent)")
-    cm.add_argument("--timeout", type=float, default=1.0, help="seconds to wait for acks (default 1)")
+    cm.add_argument("--timeout", type=at_least(0.0, float), default=1.0, help="seconds to wait for acks (default 1)")
     cm.add_argument("--speed", type=float, help="run clock speed (FORMATION_SPEED)")
     cm.add_argument("--epoch", type=float, help="run clock epoch (FORMATION_EPOCH)")
     cm.set_defaults(func=cmd_cmd)

@@ -37,6 +37,8 @@ ROUTER_PORT = 7447  # --router: Zenoh's default router port (+ --port-offset)
 # --router on one machine: the router's priority (nice, and its session's autogroup). Nice -10 is ~9x the weight of
 # a default session; the router needs 10-15 % of a core at 32 vehicles @ 50 Hz, so it takes no more than it uses.
 ROUTER_NICE = -10
+# --port-offset moves the MAVLink ports (AGENT_PORT_BASE up to two MAX_ID ranges above it) and the router's port.
+PORT_OFFSET_RANGE = (1024 - min(ROUTER_PORT, AGENT_PORT_BASE), 65535 - (AGENT_PORT_BASE + 2 * MAX_ID))
 
 
 def mavlink_ports(vid: int, max_vid: int, offset: int = 0) -> tuple[int, int]:
@@ -96,6 +98,10 @@ def _check_options(opts: LaunchOptions) -> None:
         raise LaunchError("--router with --secure: a secure run already goes through its fleet router")
     if opts.router and opts.inproc:
         raise LaunchError("--router is for the multi-process run; --inproc has no network")
+    lo, hi = PORT_OFFSET_RANGE
+    if not lo <= opts.port_offset <= hi:
+        raise LaunchError(f"--port-offset must be {lo}..{hi} (every port it moves within 1024..65535), got "
+                          f"{opts.port_offset}")
 
 
 def prepare(opts: LaunchOptions) -> tuple[Scenario, Path]:
@@ -365,10 +371,13 @@ def run_launch(opts: LaunchOptions) -> int:
     seq = None
     prev_int = signal.getsignal(signal.SIGINT)
 
-    def on_sigint(signum, frame):
+    def on_stop_signal(signum, frame):
+        # Ctrl-C and SIGTERM (`systemctl stop`, `docker stop`, a batch system's time limit) alike: land first, and
+        # a second of either stops at once.
         if seq is not None and not seq.interrupted:
-            seq.interrupted = True  # land first, then stop
-            view.line_later("interrupted: landing the fleet (Ctrl-C again to stop at once)")
+            seq.interrupted = True
+            how = "interrupted" if signum == signal.SIGINT else f"{signal.Signals(signum).name} received"
+            view.line_later(f"{how}: landing the fleet (Ctrl-C or SIGTERM again to stop at once)")
         else:
             raise KeyboardInterrupt
 
@@ -376,8 +385,8 @@ def run_launch(opts: LaunchOptions) -> int:
         fleet = MultiProcessFleet(sc, out, opts, sup, secure_cfgs)
         fleet.start_processes()
         seq = Sequencer(sc, fleet, on_tick=view.update_fn(fleet))
-        signal.signal(signal.SIGINT, on_sigint)
-        signal.signal(signal.SIGTERM, on_sigint)
+        signal.signal(signal.SIGINT, on_stop_signal)
+        signal.signal(signal.SIGTERM, on_stop_signal)
         timeline = seq.run()
     except RunAborted as exc:
         view.close()

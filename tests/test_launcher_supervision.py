@@ -7,6 +7,8 @@ import sys
 from pathlib import Path
 from types import SimpleNamespace
 
+import pytest
+
 from tests.procutil import kill_all, pids_with, wait_for
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -73,7 +75,11 @@ def test_a_line_said_from_a_signal_handler_waits_for_the_next_update_or_the_clos
     assert out.getvalue().splitlines()[-1] == "said last"
 
 
-def test_ctrl_c_lands_the_fleet_first_then_stops(tmp_path):
+@pytest.mark.parametrize(("signum", "expected"), [(signal.SIGINT, "interrupted: landing the fleet"),
+                                              (signal.SIGTERM, "SIGTERM received: landing the fleet")],
+                         ids=["ctrl-c", "sigterm"])
+def test_ctrl_c_or_sigterm_lands_the_fleet_first_then_stops(tmp_path, signum, expected):
+    """`systemctl stop` sends SIGTERM: the fleet lands as on Ctrl-C."""
     out = tmp_path / "interrupted"
     marker = str(out / "scenario.toml")
     p = launch(SHORT, "--out", out, "--speed", "2", "--port-offset", "320")
@@ -84,10 +90,10 @@ def test_ctrl_c_lands_the_fleet_first_then_stops(tmp_path):
             if "2:FORMATION 3:FORMATION" in line:
                 break
         assert any("FORMATION" in s for s in seen), "".join(seen)
-        p.send_signal(signal.SIGINT)
+        p.send_signal(signum)
         rest, stderr = p.communicate(timeout=60)
         assert p.returncode == 0, stderr
-        assert "interrupted: landing the fleet" in rest and "every vehicle LANDED" in rest
+        assert expected in rest and "every vehicle LANDED" in rest
         from launcher.rundata import load_run
 
         run = load_run(out)

@@ -3,7 +3,9 @@
 Runs the real `formation launch --inproc` machinery (InProcFleet + Sequencer: take-off, the formation phase,
 landing) on a generated N-vehicle scenario at 1 kHz physics and reports simulated seconds over wall seconds.
 `--workers K` splits the vehicles over K processes (launcher/inproc_workers.py; starting them is not timed);
-"workers" in the JSON is the number actually used (at most one per vehicle).
+"workers" in the JSON is the number actually used (at most one per vehicle); with more than one,
+"worker_round_ms" is each worker's mean round (the coordinator's own block first) and "coordinator_wait_ms" the
+mean wait for the children after its own round: the cost of an uneven split and of the pipe.
 
 The simulator's inner loop (sim.kernel) runs numba-compiled here when numba is importable, unless
 FORMATION_SIM_NUMBA=0 (or --no-numba); the one-off compile / cache load is done before the clock starts and
@@ -19,10 +21,9 @@ import tempfile
 import time
 from pathlib import Path
 
-from launcher.argtypes import at_least, positive
-
 from agent.scenario import load_scenario
 from bench.scenario_gen import write
+from launcher.argtypes import at_least, positive
 from launcher.inproc import make_fleet
 from launcher.launch import MAX_ID
 from launcher.sequence import Sequencer
@@ -49,9 +50,13 @@ def run(n: int, duration_s: float, rate_hz: float, use_numba: bool | None = None
             sim = fleet.now() - t0_sim
         finally:
             fleet.close()
-    return {"vehicles": n, "sim_seconds": round(sim, 2), "wall_seconds": round(wall, 3),
-            "realtime_factor": round(sim / wall, 2), "kernel": "numba" if compiled else "python",
-            "kernel_load_s": round(load_s, 3), "workers": getattr(fleet, "workers", 1)}
+    res = {"vehicles": n, "sim_seconds": round(sim, 2), "wall_seconds": round(wall, 3),
+           "realtime_factor": round(sim / wall, 2), "kernel": "numba" if compiled else "python",
+           "kernel_load_s": round(load_s, 3), "workers": getattr(fleet, "workers", 1)}
+    if res["workers"] > 1:  # how evenly the work was split: each worker's rounds, and the coordinator's waits
+        res["worker_round_ms"] = [round(1e3 * b / max(1, fleet.rounds), 3) for b in fleet.busy_s]
+        res["coordinator_wait_ms"] = round(1e3 * fleet.wait_s / max(1, fleet.rounds), 3)
+    return res
 
 
 def main(argv=None) -> int:

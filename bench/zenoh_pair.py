@@ -20,9 +20,9 @@ import sys
 import time
 
 import msgpack
-from launcher.argtypes import positive
 
 from agent.signals import stop_on_signals
+from launcher.argtypes import positive
 
 
 def _session(connect: str | None = None):

@@ -115,7 +115,9 @@ class _Shard:
     def round(self, states, commands, pending_end, t):
         """States from other workers (published at the previous tick: the clock still reads that tick), the
         operator's commands, the sims' catch-up to the end of the previous `advance` (as InProcFleet does it),
-        then the tick at t. Returns (what the vehicles published, the first vehicle with a non-finite command)."""
+        then the tick at t. Returns (what the vehicles published, the first vehicle with a non-finite command, the
+        round's wall seconds: the coordinator sums them per worker, to show how evenly the work is split)."""
+        t0 = time.perf_counter()
         hub = self.hub
         for src, data in states:
             hub.put_state(src, data)
@@ -131,7 +133,7 @@ class _Shard:
         for a in self.agents:
             a.tick(t)
         out, self.out = self.out, []
-        return out, _first_non_finite(self.agents)
+        return out, _first_non_finite(self.agents), time.perf_counter() - t0
 
     def close(self) -> None:
         for a in self.agents:
@@ -205,6 +207,11 @@ class WorkerFleet(LockstepIO):
         self._pending_end: float | None = None
         self._bad: list[int | None] = [None] * len(self.blocks)  # per worker, as of its last round
         self._dead: str | None = None
+        # Balance, for bench.inproc: each worker's summed round seconds, and how long the coordinator waited for
+        # the children after its own round (what the slowest child cost beyond it, plus the pipe).
+        self.busy_s = [0.0] * self.workers
+        self.wait_s = 0.0
+        self.rounds = 0
         ctx = mp.get_context("fork" if "fork" in mp.get_all_start_methods() else "spawn")
         # Worker 0 runs in this process when `local` (the default): with K = 2 on two cores that is one
         # process per core and one pipe round trip per tick instead of two, while the coordinator's own work
@@ -281,14 +288,18 @@ class WorkerFleet(LockstepIO):
         if self._local is not None:
             msg, inbound[0] = (inbound[0], commands, pending, t), []
             replies[0] = self._local.round(*msg)
+        t_wait = time.perf_counter()
         for w in self.conns:
             replies[w] = self._recv(w)
+        self.wait_s += time.perf_counter() - t_wait
+        self.rounds += 1
         if self._dead is not None:
             raise RunAborted(self._dead)
         self.clock.set(t)
         keys, dest = self._keys, self._dest
         for w in range(self.workers):  # worker order = vehicle order: the recorder sees what K = 1 would
-            out, self._bad[w] = replies[w]
+            out, self._bad[w], busy = replies[w]
+            self.busy_s[w] += busy
             for key, data in out:
                 kv = keys.get(key)
                 if kv is None:

@@ -23,6 +23,12 @@ def test_inproc_shape(workers):
     r = _run("bench.inproc", "--vehicles", "2", "--duration", "1", "--no-numba", "--workers", str(workers))
     assert set(r) >= {"vehicles", "sim_seconds", "wall_seconds", "realtime_factor", "kernel", "workers"}
     assert r["vehicles"] == 2 and r["kernel"] == "python" and r["sim_seconds"] > 1.0 and r["workers"] == workers
+    if workers == 1:
+        assert "worker_round_ms" not in r and "coordinator_wait_ms" not in r
+    else:  # the balance of the split: every worker's mean round, and the coordinator's mean wait, in a round's time
+        rounds = r["worker_round_ms"]
+        assert len(rounds) == workers and all(0 < x < 1e3 * r["wall_seconds"] for x in rounds)
+        assert 0 <= r["coordinator_wait_ms"] < 1e3 * r["wall_seconds"]
 
 
 def test_agent_shape():

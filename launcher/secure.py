@@ -186,12 +186,6 @@ def write_config(path: str | Path, cfg: dict) -> Path:
     return path
 
 
-def free_port() -> int:
-    """A TCP port free on 127.0.0.1 now, below the ephemeral range, so that nothing else takes it before the
-    router binds it moments later (sim.ports)."""
-    return ports.free_port(socket.SOCK_STREAM)
-
-
 def fleet_parents(scenario) -> dict[int, list[int]]:
     """Vehicle id -> its parents' ids, from an agent.scenario.Scenario."""
     return {v.id: [e.parent for e in scenario.parents(v.id)] for v in scenario.vehicles}
@@ -212,7 +206,8 @@ def prepare_secure_run(keys_dir: str | Path, scenario, out_dir: str | Path, port
         hint = " ".join(f"--vehicle {c[8:]}" if c.startswith("vehicle-") else f"--{c}" for c in missing)
         raise keys.KeysError(f"{keys_dir}: keys missing for {', '.join(missing) or 'the CA'} "
                              f"(formation keys init / issue {hint})")
-    port = port or free_port()
+    # Below the ephemeral range, so that nothing takes the port before the router binds it (sim.ports).
+    port = port or ports.free_port(socket.SOCK_STREAM)
     d = Path(out_dir) / "zenoh"
     d.mkdir(mode=0o700, parents=True, exist_ok=True)
     out = {"port": port,

@@ -28,6 +28,7 @@ from __future__ import annotations
 
 import json
 import math
+import re
 import threading
 from collections import deque
 from collections.abc import Callable, Iterable
@@ -152,6 +153,17 @@ class Bus(Protocol):
 
 
 # ------------------------------------------------------------------------------------------------- Zenoh
+
+
+def zenoh_error_text(exc: BaseException) -> str:
+    """A zenoh error as one readable line: a JSON5 error's own message, without the Rust source locations that
+    zenoh appends (`... at /root/.cargo/git/checkouts/zenoh-.../endpoint.rs:615.`)."""
+    lines = str(exc).strip().splitlines()
+    text = lines[0] if lines else type(exc).__name__
+    inner = re.search(r'msg: "(.*?)", location', text)  # `JSON error: Message { msg: "...", location: ... }`
+    if inner:
+        text = inner.group(1)
+    return re.sub(r" at /\S+\.rs:\d+\.?", "", text).strip() or type(exc).__name__
 
 
 def zenoh_config(network=None, config_file: str | None = None):

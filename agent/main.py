@@ -79,7 +79,7 @@ def main(argv: list[str] | None = None) -> int:
 
     import zenoh
 
-    from agent.bus import ZenohBus, zenoh_config
+    from agent.bus import ZenohBus, zenoh_config, zenoh_error_text
     from agent.loop import Agent, run_agents, shutdown_agents
     from agent.mavlink_link import MavlinkLink, link_frame_options
     from agent.mavlink_transport import default_url, open_transport
@@ -90,7 +90,7 @@ def main(argv: list[str] | None = None) -> int:
         try:
             cfgs.append(zenoh_config(sc.network, zfile))
         except Exception as exc:  # zenoh raises ZError for a bad or missing file
-            return _fail(f"--zenoh {zfile}: {str(exc).splitlines()[0] if str(exc) else type(exc).__name__}")
+            return _fail(f"--zenoh {zfile}: {zenoh_error_text(exc)}")
 
     links: list[MavlinkLink | None] = []
     with contextlib.ExitStack() as stack:

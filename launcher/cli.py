@@ -48,6 +48,9 @@ def cmd_launch(args) -> int:
 
 
 def cmd_cmd(args) -> int:
+    import zenoh
+
+    from agent.bus import zenoh_error_text
     from agent.clock import clock_from_args
     from agent.command import send_command
     from agent.wire import P_MAX_M
@@ -73,9 +76,12 @@ def cmd_cmd(args) -> int:
         clock = clock_from_args(args.speed, args.epoch)
     except ValueError as exc:
         return _fail(str(exc))
-    res = send_command(fleet or "demo", args.command, start_in_s=args.start_in, target=target,
-                       duration=args.duration, to=args.to, expect=args.expect, network=network,
-                       config_file=args.zenoh, clock=clock, timeout_s=args.timeout)
+    try:
+        res = send_command(fleet or "demo", args.command, start_in_s=args.start_in, target=target,
+                           duration=args.duration, to=args.to, expect=args.expect, network=network,
+                           config_file=args.zenoh, clock=clock, timeout_s=args.timeout)
+    except zenoh.ZError as exc:  # a bad --zenoh file, or a session that cannot open with it
+        return _fail(f"{f'--zenoh {args.zenoh}: ' if args.zenoh else ''}{zenoh_error_text(exc)}")
     acked = ", ".join(f"{v}: {r}" for v, r in sorted(res.acked.items())) or "nobody"
     print(f"{args.command} ({res.cid}) acked by {acked}")
     refused = {v: r for v, r in sorted(res.acked.items()) if r != "ok"}

@@ -27,6 +27,7 @@ from pathlib import Path
 
 import msgpack
 
+from agent.bus import zenoh_error_text
 from agent.formation import FormationPlan
 from agent.scenario import Scenario, ScenarioError, load_scenario
 from agent.signals import stop_on_signals
@@ -260,7 +261,8 @@ def main(argv: list[str] | None = None) -> int:
         print(f"recorder: error: {exc}", file=sys.stderr)
         return 2
     except Exception as exc:  # zenoh.ZError on a bad --zenoh file
-        print(f"recorder: error: {exc}", file=sys.stderr)
+        where = f"--zenoh {args.zenoh}: " if args.zenoh else ""
+        print(f"recorder: error: {where}{zenoh_error_text(exc)}", file=sys.stderr)
         return 2
     stopped = stop_on_signals(signal.SIGINT, signal.SIGTERM)
     meta = {"speed": str(clock.speed), "epoch": repr(clock.epoch_s), "wall_start": repr(time.time())}

@@ -21,6 +21,7 @@ import signal
 import sys
 import time
 
+from agent.bus import zenoh_error_text
 from agent.signals import stop_on_signals
 
 DEFAULT_LISTEN = ("tcp/127.0.0.1:7447",)
@@ -93,7 +94,7 @@ def main_args(args) -> int:
             endpoints = args.listen or list(DEFAULT_LISTEN)
             cfg = router_config(endpoints, args.connect, args.lease_ms, args.keep_alive, args.multicast_interface)
     except zenoh.ZError as exc:
-        print(f"formation router: bad config: {str(exc).splitlines()[0] if str(exc) else exc}", file=sys.stderr)
+        print(f"formation router: bad config: {zenoh_error_text(exc)}", file=sys.stderr)
         return 2
     if isinstance(endpoints, dict):  # per-mode form {router: [...], peer: [...]}
         endpoints = endpoints.get("router", [])
@@ -105,6 +106,5 @@ def main_args(args) -> int:
     try:
         return serve(cfg, stopped, ready)
     except zenoh.ZError as exc:
-        print(f"formation router: cannot open the router: {str(exc).splitlines()[0] if str(exc) else exc}",
-              file=sys.stderr)
+        print(f"formation router: cannot open the router: {zenoh_error_text(exc)}", file=sys.stderr)
         return 1

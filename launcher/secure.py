@@ -36,6 +36,7 @@ import socket
 from collections.abc import Iterable, Mapping
 from pathlib import Path
 
+from agent.bus import zenoh_error_text
 from agent.signals import stop_on_signals
 from launcher import keys
 from sim import ports
@@ -268,7 +269,7 @@ def main(argv: list[str] | None = None) -> int:
     try:
         return run_router(args.config, stopped, ready)
     except zenoh.ZError as exc:
-        print(f"launcher.secure: cannot open the router: {str(exc).splitlines()[0]}", file=sys.stderr)
+        print(f"launcher.secure: cannot open the router: {zenoh_error_text(exc)}", file=sys.stderr)
         return 1
 
 

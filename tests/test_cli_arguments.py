@@ -137,3 +137,38 @@ def test_launch_port_offset_must_keep_every_port_valid(offset, capsys, tmp_path)
     assert capsys.readouterr().err == ("formation: error: --port-offset must be -6423..50495 (every port it moves "
                                        f"within 1024..65535), got {offset}\n")
     assert not out.exists()  # refused before anything is written
+
+
+BAD_ZENOH = '{mode: "peer", listen: {endpoints: ["bogus"]}}\n'
+BAD_ENDPOINT = "Endpoints must be of the form <protocol>/<address>[?<metadata>][#<config>]: bogus"
+
+
+def test_zenoh_errors_read_as_one_line_without_rust_source_paths(tmp_path):
+    import zenoh
+
+    from agent.bus import zenoh_error_text
+
+    bad = tmp_path / "bad.json5"
+    bad.write_text(BAD_ZENOH)
+    with pytest.raises(zenoh.ZError) as e:
+        zenoh.Config.from_file(str(bad))
+    assert "/root/.cargo" in str(e.value) or ".rs:" in str(e.value)  # what zenoh itself says
+    assert zenoh_error_text(e.value) == BAD_ENDPOINT
+    assert zenoh_error_text(RuntimeError("invalid port value at /x/y/lib.rs:62.")) == "invalid port value"
+    assert zenoh_error_text(RuntimeError("")) == "RuntimeError"
+
+
+@pytest.mark.parametrize("argv, prefix", [
+    (["-m", "launcher.cli", "cmd", "land", "--fleet", "nobody", "--zenoh", "{bad}"],
+     "formation: error: --zenoh {bad}: "),
+    (["-m", "agent.main", "--scenario", str(ROOT / "scenarios" / "exp1-static-square.toml"), "--id", "2", "--zenoh",
+      "{bad}"], "formation-agent: --zenoh {bad}: "),
+], ids=["formation cmd", "formation-agent"])
+def test_a_bad_zenoh_file_is_one_line_exit_2(argv, prefix, tmp_path):
+    """`formation cmd --zenoh` with a bad file used to end in zenoh's traceback."""
+    bad = tmp_path / "bad.json5"
+    bad.write_text(BAD_ZENOH)
+    argv = [a.replace("{bad}", str(bad)) for a in argv]
+    r = subprocess.run([sys.executable, *argv], cwd=ROOT, capture_output=True, text=True, timeout=60)
+    assert r.returncode == 2 and "Traceback" not in r.stderr
+    assert r.stderr == prefix.replace("{bad}", str(bad)) + BAD_ENDPOINT + "\n"

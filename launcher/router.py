@@ -106,5 +106,6 @@ def main_args(args) -> int:
     try:
         return serve(cfg, stopped, ready)
     except zenoh.ZError as exc:
-        print(f"formation router: cannot open the router: {zenoh_error_text(exc)}", file=sys.stderr)
+        print(f"formation router: cannot open the router on {' '.join(endpoints) or 'no endpoint'}: "
+              f"{zenoh_error_text(exc)}", file=sys.stderr)
         return 1

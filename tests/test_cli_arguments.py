@@ -172,3 +172,10 @@ def test_a_bad_zenoh_file_is_one_line_exit_2(argv, prefix, tmp_path):
     r = subprocess.run([sys.executable, *argv], cwd=ROOT, capture_output=True, text=True, timeout=60)
     assert r.returncode == 2 and "Traceback" not in r.stderr
     assert r.stderr == prefix.replace("{bad}", str(bad)) + BAD_ENDPOINT + "\n"
+
+
+def test_a_router_that_cannot_listen_names_its_endpoint():
+    r = subprocess.run([sys.executable, "-m", "launcher.cli", "router", "--listen", "tcp/127.0.0.1:99999"], cwd=ROOT,
+                       capture_output=True, text=True, timeout=60)
+    assert r.returncode == 1
+    assert r.stderr == "formation router: cannot open the router on tcp/127.0.0.1:99999: invalid port value\n"

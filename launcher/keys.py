@@ -255,8 +255,8 @@ def cli_keys(args) -> int:
             print(f"fleet CA: {cert} (key {key}, mode 0600)")
             return 0
         if args.vehicle is not None:
-            if args.vehicle < 1:
-                raise KeysError(f"--vehicle must be a positive id, got {args.vehicle}")
+            if not 1 <= args.vehicle <= 250:  # a scenario's vehicle ids: MAVLink system ids
+                raise KeysError(f"--vehicle must be 1..250 (a vehicle id), got {args.vehicle}")
             cn = vehicle_cn(args.vehicle)
         else:
             cn = "operator" if args.operator else "recorder" if args.recorder else "router"

@@ -91,6 +91,9 @@ def main_args(args) -> int:
             if args.lease_ms is not None and not 100 <= args.lease_ms <= 600_000:
                 print("formation router: --lease-ms must be 100..600000", file=sys.stderr)
                 return 2
+            if not 1 <= args.keep_alive <= 100:  # the scenario's [network] keep_alive range
+                print(f"formation router: --keep-alive must be 1..100, got {args.keep_alive}", file=sys.stderr)
+                return 2
             endpoints = args.listen or list(DEFAULT_LISTEN)
             cfg = router_config(endpoints, args.connect, args.lease_ms, args.keep_alive, args.multicast_interface)
     except zenoh.ZError as exc:

@@ -179,3 +179,20 @@ def test_a_router_that_cannot_listen_names_its_endpoint():
                        capture_output=True, text=True, timeout=60)
     assert r.returncode == 1
     assert r.stderr == "formation router: cannot open the router on tcp/127.0.0.1:99999: invalid port value\n"
+
+
+@pytest.mark.parametrize("value", ["-5", "0", "101"])
+def test_router_keep_alive_is_the_scenarios_range(value, capsys):
+    assert cli.main(["router", "--keep-alive", value]) == 2  # refused before a session opens
+    assert capsys.readouterr().err == f"formation router: --keep-alive must be 1..100, got {value}\n"
+
+
+@pytest.mark.parametrize("vid", ["0", "251"])
+def test_keys_are_issued_only_for_a_possible_vehicle_id(vid, capsys, tmp_path):
+    keys = tmp_path / "keys"
+    assert cli.main(["keys", "init", str(keys)]) == 0
+    before = sorted(p.name for p in keys.iterdir())
+    capsys.readouterr()
+    assert cli.main(["keys", "issue", str(keys), "--vehicle", vid]) == 2
+    assert capsys.readouterr().err == f"formation: error: --vehicle must be 1..250 (a vehicle id), got {vid}\n"
+    assert sorted(p.name for p in keys.iterdir()) == before  # no key, no certificate

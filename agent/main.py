@@ -116,7 +116,7 @@ def main(argv: list[str] | None = None) -> int:
             try:
                 session = zenoh.open(cfg)
             except Exception as exc:
-                return _fail(f"cannot open the Zenoh session: {str(exc).splitlines()[0] if str(exc) else exc}", 1)
+                return _fail(f"cannot open the Zenoh session: {zenoh_error_text(exc)}", 1)
             stack.enter_context(session)
             bus = ZenohBus(session, sc.fleet, vehicle.id, [e.parent for e in sc.parents(vehicle.id)], clock)
             agents.append(Agent(sc, vehicle.id, bus, clock, link, on_exit=args.on_exit))

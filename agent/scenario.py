@@ -21,6 +21,9 @@ LOST_ACTIONS = ("hold", "land")
 ANTI_WINDUP_MODES = ("none", "conditional", "clamp", "both")
 CENTRE_TYPES = ("static", "waypoints", "shuttle")
 POSITION_SOURCES = ("local", "global")
+MAX_VEHICLE_ID = 250  # vehicle ids are MAVLink system ids, 1..250
+LEASE_MS_RANGE = (100, 600_000)  # [network] lease_ms, and `formation router --lease-ms`
+KEEP_ALIVE_RANGE = (1, 100)  # [network] keep_alive (keep-alives per lease), and `formation router --keep-alive`
 
 
 class ScenarioError(ValueError):
@@ -598,8 +601,8 @@ def _network(r: _Reader | None) -> Network:
                   listen=r.strings("listen", d.listen), connect=r.strings("connect", d.connect),
                   multicast=r.boolean("multicast", d.multicast),
                   multicast_interface=r.string("multicast_interface", d.multicast_interface),
-                  lease_ms=_int_ms(r, "lease_ms", d.lease_ms, 100, 600_000),
-                  keep_alive=int(_int_ms(r, "keep_alive", d.keep_alive, 1, 100)),
+                  lease_ms=_int_ms(r, "lease_ms", d.lease_ms, *LEASE_MS_RANGE),
+                  keep_alive=int(_int_ms(r, "keep_alive", d.keep_alive, *KEEP_ALIVE_RANGE)),
                   connect_retry_ms=_int_ms(r, "connect_retry_ms", d.connect_retry_ms, 10, 600_000))
     if out.mode == "client" and not out.connect:
         raise r.fail("connect", "client mode needs at least one router endpoint")
@@ -631,8 +634,8 @@ def _frames(r: _Reader | None) -> Frames:
 
 def _vehicle(r: _Reader) -> Vehicle:
     vid = r.integer("id", required=True)
-    if not 1 <= vid <= 250:
-        raise r.fail("id", f"must be 1..250 (a MAVLink system id), got {vid}")
+    if not 1 <= vid <= MAX_VEHICLE_ID:
+        raise r.fail("id", f"must be 1..{MAX_VEHICLE_ID} (a MAVLink system id), got {vid}")
     role = r.string("role", "follower", choices=ROLES)
     slot = r.vec("slot", (0.0, 0.0, 0.0))
     start = r.vec("start", (0.0, 0.0, 0.0))

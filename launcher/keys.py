@@ -23,6 +23,8 @@ import re
 from dataclasses import dataclass
 from pathlib import Path
 
+from agent.scenario import MAX_VEHICLE_ID
+
 CA_KEY = "ca.key"
 CA_CERT = "ca.pem"
 CA_CN = "formation-fleet-ca"
@@ -255,8 +257,8 @@ def cli_keys(args) -> int:
             print(f"fleet CA: {cert} (key {key}, mode 0600)")
             return 0
         if args.vehicle is not None:
-            if not 1 <= args.vehicle <= 250:  # a scenario's vehicle ids: MAVLink system ids
-                raise KeysError(f"--vehicle must be 1..250 (a vehicle id), got {args.vehicle}")
+            if not 1 <= args.vehicle <= MAX_VEHICLE_ID:  # a scenario's vehicle ids
+                raise KeysError(f"--vehicle must be 1..{MAX_VEHICLE_ID} (a vehicle id), got {args.vehicle}")
             cn = vehicle_cn(args.vehicle)
         else:
             cn = "operator" if args.operator else "recorder" if args.recorder else "router"

@@ -17,14 +17,14 @@ from pathlib import Path
 
 import tomli_w
 
-from agent.scenario import Scenario, ScenarioError, build_scenario, load_raw
+from agent.scenario import MAX_VEHICLE_ID, Scenario, ScenarioError, build_scenario, load_raw
 from launcher.check import analyse, explain
 from launcher.sequence import RunAborted, Sequencer, Timeline
 from launcher.supervise import Supervisor, tail
 
 AGENT_PORT_BASE = 14540  # PX4 SITL convention: the offboard client of instance n listens on 14540 + n
 SIM_PORT_BASE = 14580  # ... and PX4 instance n binds 14580 + n
-MAX_ID = 250
+MAX_ID = MAX_VEHICLE_ID
 # What an agent gets when the launcher dies (SIGKILLed, crashed): SIGKILL, not SIGTERM. The simulators get
 # SIGTERM and exit at once, so an agent's landing on exit has nothing left to land. It was chosen when agents
 # were left as orphans after that SIGTERM (twice in six clean-clone CI runs): the burst of SIGTERMs one death

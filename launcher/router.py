@@ -22,6 +22,7 @@ import sys
 import time
 
 from agent.bus import zenoh_error_text
+from agent.scenario import KEEP_ALIVE_RANGE, LEASE_MS_RANGE
 from agent.signals import stop_on_signals
 
 DEFAULT_LISTEN = ("tcp/127.0.0.1:7447",)
@@ -88,11 +89,13 @@ def main_args(args) -> int:
                 return 2
             endpoints = json.loads(cfg.get_json("listen/endpoints") or "[]")
         else:
-            if args.lease_ms is not None and not 100 <= args.lease_ms <= 600_000:
-                print("formation router: --lease-ms must be 100..600000", file=sys.stderr)
+            (lease_lo, lease_hi), (ka_lo, ka_hi) = LEASE_MS_RANGE, KEEP_ALIVE_RANGE  # the scenario's [network] ranges
+            if args.lease_ms is not None and not lease_lo <= args.lease_ms <= lease_hi:
+                print(f"formation router: --lease-ms must be {lease_lo}..{lease_hi}", file=sys.stderr)
                 return 2
-            if not 1 <= args.keep_alive <= 100:  # the scenario's [network] keep_alive range
-                print(f"formation router: --keep-alive must be 1..100, got {args.keep_alive}", file=sys.stderr)
+            if not ka_lo <= args.keep_alive <= ka_hi:
+                print(f"formation router: --keep-alive must be {ka_lo}..{ka_hi}, got {args.keep_alive}",
+                      file=sys.stderr)
                 return 2
             endpoints = args.listen or list(DEFAULT_LISTEN)
             cfg = router_config(endpoints, args.connect, args.lease_ms, args.keep_alive, args.multicast_interface)

@@ -123,6 +123,7 @@ def payload_packer(cls):
     return pack_arrays
 
 
+GRID_SLACK_S = 1e-7  # a physics time (steps x dt) may land a rounding error before a grid point, never this far
 BATCH_BYTES = 1400  # a batched datagram stays below a typical 1500-byte MTU (PX4's network buffer is as small)
 
 
@@ -255,7 +256,11 @@ class Link:
         return True
 
     def due(self, now_s: float) -> list[int]:
-        """Stream ids due at now_s; schedules the next send on a fixed grid (no drift, no bursts)."""
+        """Stream ids due at now_s. Each stream's next send is the next multiple of its period on the physics
+        clock (no drift, no bursts after a late tick). Streams of one period thus fall due in the same outer
+        tick and leave in one datagram, however far apart their SET_MESSAGE_INTERVALs came: the agent's two
+        control-rate streams had taken two datagrams per period whenever its two requests (or a retry of one)
+        reached the sim in different ticks."""
         if now_s < self._next_any_s:
             return []  # half the outer ticks at 50 Hz telemetry: skip the walk over every stream
         out = []
@@ -265,11 +270,13 @@ class Link:
             if period <= 0.0:
                 continue
             t = nd.get(mid)
-            if t is None or now_s >= t:
+            if t is None or now_s >= t - GRID_SLACK_S:
                 out.append(mid)
-                t = now_s + period if t is None or now_s - t > period else t + period
+                # The slack keeps a tick that lands a rounding error before a grid point from counting as the
+                # point before it, which would send the stream again on the next tick.
+                t = (math.floor((now_s + GRID_SLACK_S) / period) + 1) * period
                 nd[mid] = t
             if t < first:
                 first = t
-        self._next_any_s = first
+        self._next_any_s = first - GRID_SLACK_S
         return out

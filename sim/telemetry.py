@@ -121,7 +121,9 @@ class Telemetry:
 
     # ------------------------------------------------------------------------------ stream contents
     def boot_ms(self) -> int:
-        return int((self.ap.t_s - self.ap.t0_s) * 1000.0) & 0xFFFFFFFF
+        # Truncated as PX4's (hrt_absolute_time() / 1000); the microsecond of slack keeps a physics time a rounding
+        # error short of a whole millisecond (steps x dt) from reading one millisecond early.
+        return int((self.ap.t_s - self.ap.t0_s) * 1000.0 + 1e-3) & 0xFFFFFFFF
 
     # Field values from `s`, the plant's state snapshot (sim.kernel's indices; the same floats as the plant's
     # attribute views, read once).

@@ -50,3 +50,28 @@ def test_unbatched_link_sends_one_frame_per_datagram():
     tap = link.transport = Tap(link.transport)
     h.run(1.0)
     assert len(tap.datagrams) == link.sent > 50
+
+
+def test_streams_of_one_rate_share_datagrams_however_their_requests_arrive():
+    """The agent asks for ATTITUDE_QUATERNION and LOCAL_POSITION_NED at its control rate in two commands, and
+    retries one until it is acknowledged. Each request restarts its stream; on the physics-clock grid both
+    still fall due in the same outer tick, so a period costs the agent one datagram to read, not two."""
+    h = Harness(SimConfig(vehicle_id=2))
+    link = h.ap.links[0]
+    interval_us = 1e6 / 50.0
+    h.client.command(mavlink.MAV_CMD_SET_MESSAGE_INTERVAL, mavlink.MAVLINK_MSG_ID_ATTITUDE_QUATERNION, interval_us)
+    h.run(0.03)  # the second request lands three outer ticks later, and a retry of it later still
+    h.client.command(mavlink.MAV_CMD_SET_MESSAGE_INTERVAL, mavlink.MAVLINK_MSG_ID_LOCAL_POSITION_NED, interval_us)
+    h.run(0.06)  # (each 10 ms off the 20 ms period of the first)
+    h.client.command(mavlink.MAV_CMD_SET_MESSAGE_INTERVAL, mavlink.MAVLINK_MSG_ID_LOCAL_POSITION_NED, interval_us)
+    h.run(0.05)
+    tap = link.transport = Tap(link.transport)
+    h.run(2.0)  # 200 outer ticks of 10 ms
+    parser = mavlink.MAVLink(None)
+    parser.robust_parsing = True
+    by_datagram = [{m.get_type() for m in parser.parse_buffer(d) or []} for d in tap.datagrams]
+    with_aq = [kinds for kinds in by_datagram if "ATTITUDE_QUATERNION" in kinds]
+    with_lpn = [kinds for kinds in by_datagram if "LOCAL_POSITION_NED" in kinds]
+    assert len(with_aq) == len(with_lpn) == 100  # 50 Hz each over 2 s: no burst, no gap
+    assert all("LOCAL_POSITION_NED" in kinds for kinds in with_aq)  # always together
+    assert len(tap.datagrams) == 100  # the 10 Hz and slower streams ride in the same datagrams too

@@ -218,6 +218,7 @@ def test_setpoints_as_values_do_what_their_message_objects_do():
         ap = h.ap
         runs.append((sent, ap.truth, ap.rejected_setpoints, ap.last_reject_reason, ap.handler_errors,
                      ap.commander.last_setpoint, ap.links[0].received, ap.links[0].bad, ap.mode_name))
-    assert runs[0][2] > 20 and len(runs[0][0]) > 400  # refusals and the telemetry stream really exercised
+    # Refusals and the telemetry stream really exercised: 8 s of flight, a datagram per 20 ms at the least.
+    assert runs[0][2] > 20 and len(runs[0][0]) >= 400
     for i, (a, b) in enumerate(zip(runs[0], runs[1], strict=True)):
         assert repr(a) == repr(b), i  # repr: NaN fields (an uncontrolled setpoint axis) compare equal too

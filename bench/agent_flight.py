@@ -8,7 +8,8 @@
   format and Zenoh QoS the agents use (a `ZenohBus` for each); and the operator's `takeoff` and `start`.
 The agent takes off, starts the formation, then its whole process's CPU (every thread: `/proc/<pid>/task/*/
 schedstat`, ns) is read over S seconds of formation flight, after 3 s for the transient. Also reported: the
-same by thread name (the main thread is "main"), its RSS and the loop's rate from its status.
+same by thread name (the main thread is "main"), its RSS, the loop's rate from its status, and the sim process's
+CPU over the same window (`sim_cpu_percent`: one vehicle's simulator, alone).
 
 Unlike `bench.scale`'s `agent_by_parents`, no other agent or sim shares the machine: this is the figure for an
 agent onboard its companion computer. The parents' publishers (this process) and the sim are on the same two
@@ -106,7 +107,8 @@ def flight(scenario_path: Path, seconds: float, agent_argv: list[str] | None = N
     clock = RunClock()
     try:
         sim = sim_argv(sys.executable, str(scenario_path), [VID], {VID: (agent_port, sim_port)})
-        procs.append(subprocess.Popen(sim, stderr=subprocess.DEVNULL))
+        sim_proc = subprocess.Popen(sim, stderr=subprocess.DEVNULL)
+        procs.append(sim_proc)
         agent = subprocess.Popen((agent_argv or [sys.executable, "-m", "agent.main"])
                                  + ["--scenario", str(scenario_path), "--id", str(VID),
                                     "--mavlink", f"udpin:127.0.0.1:{agent_port}"],
@@ -135,9 +137,9 @@ def flight(scenario_path: Path, seconds: float, agent_argv: list[str] | None = N
             _wait_for(statuses, lambda st: st.get("phase") == "FORMATION" and st.get("degraded") is None, 10.0,
                       "fly in formation")
             time.sleep(WARMUP_S)
-            t0, cpu0 = time.monotonic(), thread_cpu_ns(agent.pid)
+            t0, cpu0, sim0 = time.monotonic(), thread_cpu_ns(agent.pid), thread_cpu_ns(sim_proc.pid)
             time.sleep(seconds)
-            t1, cpu1 = time.monotonic(), thread_cpu_ns(agent.pid)
+            t1, cpu1, sim1 = time.monotonic(), thread_cpu_ns(agent.pid), thread_cpu_ns(sim_proc.pid)
             rss = rss_mb(agent.pid)
             st = _wait_for(statuses, lambda st: st.get("t", 0.0) > clock.now() - 1.0, 2.0, "report its status")
             sub.undeclare()
@@ -159,7 +161,8 @@ def flight(scenario_path: Path, seconds: float, agent_argv: list[str] | None = N
     for tid, (name, ns) in cpu1.items():
         by_name[name] += ns - cpu0.get(tid, (name, 0))[1]
     total = sum(by_name.values())
+    sim_ns = sum(ns - sim0.get(tid, (name, 0))[1] for tid, (name, ns) in sim1.items())
     return {"seconds": round(t1 - t0, 2), "parents": len(parents), "rate_hz": st["loop"]["rate_hz"],
             "cpu_percent": round(100.0 * total / wall_ns, 2),
             "cpu_percent_by_thread": {k: round(100.0 * v / wall_ns, 2) for k, v in by_name.most_common()},
-            "rss_mb": round(rss, 1)}
+            "rss_mb": round(rss, 1), "sim_cpu_percent": round(100.0 * sim_ns / wall_ns, 2)}

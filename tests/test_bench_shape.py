@@ -40,7 +40,9 @@ def test_agent_shape():
     assert all(isinstance(v, float) and v > 0 for v in r["tick_cpu_us"].values())
     # one agent flew in formation on its three parents' states, and its threads' CPU adds up
     f = r["flight"]
-    assert set(f) == {"seconds", "parents", "rate_hz", "cpu_percent", "cpu_percent_by_thread", "rss_mb"}
+    assert set(f) == {"seconds", "parents", "rate_hz", "cpu_percent", "cpu_percent_by_thread", "rss_mb",
+                      "sim_cpu_percent"}
+    assert f["sim_cpu_percent"] > 0  # the sim ran 1 kHz physics meanwhile
     assert f["parents"] == 3 and f["seconds"] >= 1.0 and 45.0 < f["rate_hz"] < 55.0 and 0 < f["rss_mb"] < 200
     assert f["cpu_percent_by_thread"]["main"] > 0
     assert abs(sum(f["cpu_percent_by_thread"].values()) - f["cpu_percent"]) < 0.1

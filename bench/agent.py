@@ -18,6 +18,10 @@ The code is the same in every case; the difference is what the core's caches and
 cost a real-time agent pays at every tick. Spinning tells the part lost to time passing (other work on the same
 physical core, such as a VM host's) from the part lost to sleeping.
 
+Host costs (`host_us`: "syscall", "udp_send_recv", "thread_wake"): what this machine charges for a trivial system
+call, a loopback datagram sent and read back, and a hand-over between two threads (bench/host_costs.py); with
+`tick_cpu_us`, what an agent's CPU on this machine is made of besides its Python.
+
 Start-up to first setpoint, defined as: a restarted agent of an airborne vehicle. A real `formation-sim`
 process (1 kHz physics, real time) is armed, taken off and left hovering in Hold by this benchmark; the fleet
 is in its formation phase (a Zenoh queryable here answers the late-join query with the fleet's last `start`
@@ -51,6 +55,7 @@ from agent.controller import VehicleController
 from agent.formation import FormationPlan
 from agent.scenario import load_scenario
 from bench.agent_flight import flight
+from bench.host_costs import host_costs
 from bench.scenario_gen import write
 from launcher.argtypes import at_least
 from launcher.launch import sim_argv
@@ -339,6 +344,7 @@ def _measure(a) -> dict:
         tick_path = Path(d) / "tick8.toml"
         write(tick_path, 8, rate_hz=50.0, duration_s=1.0 if a.quick else 6.0, fleet=fleet)
         res["tick_cpu_us"] = tick_cpu(tick_path)
+        res["host_us"] = host_costs(LOOP_SCALE, REPS)
         runs = [startup(path, fleet) for _ in range(a.startup_runs)]
         if a.flight_seconds > 0:
             flight_path = Path(d) / "flight8.toml"

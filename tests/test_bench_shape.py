@@ -38,6 +38,8 @@ def test_agent_shape():
         assert isinstance(r[k], float) and r[k] > 0, k
     assert set(r["tick_cpu_us"]) == {"back_to_back", "after_1ms", "after_10ms", "after_10ms_spinning"}
     assert all(isinstance(v, float) and v > 0 for v in r["tick_cpu_us"].values())
+    assert set(r["host_us"]) == {"syscall", "udp_send_recv", "thread_wake"}
+    assert all(isinstance(v, float) and v > 0 for v in r["host_us"].values())
     # one agent flew in formation on its three parents' states, and its threads' CPU adds up
     f = r["flight"]
     assert set(f) == {"seconds", "parents", "rate_hz", "cpu_percent", "cpu_percent_by_thread", "rss_mb",

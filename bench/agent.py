@@ -55,7 +55,7 @@ from agent.controller import VehicleController
 from agent.formation import FormationPlan
 from agent.scenario import load_scenario
 from bench.agent_flight import flight
-from bench.host_costs import host_costs
+from bench.host_costs import host_costs, median_us
 from bench.scenario_gen import write
 from launcher.argtypes import at_least
 from launcher.launch import sim_argv
@@ -69,13 +69,7 @@ REPS = 5
 
 
 def _median_us(fn, n: int, reps: int | None = None) -> float:
-    reps = REPS if reps is None else reps
-    out = []
-    for _ in range(reps):
-        t0 = time.perf_counter()
-        fn(n)
-        out.append((time.perf_counter() - t0) / n * 1e6)
-    return round(statistics.median(out), 2)
+    return median_us(fn, n, REPS if reps is None else reps)
 
 
 def micro(scenario_path: Path) -> dict:

@@ -20,7 +20,8 @@ import threading
 import time
 
 
-def _median_us(fn, n: int, reps: int) -> float:
+def median_us(fn, n: int, reps: int) -> float:
+    """us per call of fn(n)'s n calls: the median over `reps` runs (bench.agent's micro-benchmarks too)."""
     runs = []
     for _ in range(reps):
         t0 = time.perf_counter()
@@ -78,9 +79,9 @@ def host_costs(scale: float = 1.0, reps: int = 5) -> dict:
     """us per syscall, per loopback datagram sent and read, per thread hand-over (medians of `reps` loops)."""
     tx, rx = _udp_pair()
     try:
-        return {"syscall": _median_us(_syscall, max(10, int(20_000 * scale)), reps),
-                "udp_send_recv": _median_us(_udp_send_recv(tx, rx), max(10, int(5_000 * scale)), reps),
-                "thread_wake": _median_us(_thread_wake, max(10, int(4_000 * scale)), reps)}
+        return {"syscall": median_us(_syscall, max(10, int(20_000 * scale)), reps),
+                "udp_send_recv": median_us(_udp_send_recv(tx, rx), max(10, int(5_000 * scale)), reps),
+                "thread_wake": median_us(_thread_wake, max(10, int(4_000 * scale)), reps)}
     finally:
         tx.close()
         rx.close()

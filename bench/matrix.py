@@ -196,10 +196,13 @@ def report(path: Path, figure: Path | None) -> str:
             lines.append(f"| {k} | {_fmt(_med(agent, k), 2)} |")
         for gap in ("back_to_back", "after_1ms", "after_10ms", "after_10ms_spinning"):
             lines.append(f"| tick_cpu_us.{gap} | {_fmt(_med(agent, 'tick_cpu_us', gap), 1)} |")
+        for cost in ("syscall", "udp_send_recv", "thread_wake"):  # the host's prices (bench/host_costs.py)
+            lines.append(f"| host_us.{cost} | {_fmt(_med(agent, 'host_us', cost), 2)} |")
         # One agent alone, 3 parents at 50 Hz (bench/agent_flight.py): the onboard figure of the target.
         for label, path, nd in (("flight.cpu_percent (one agent alone)", ("cpu_percent",), 2),
                                 ("flight.main_thread_percent", ("cpu_percent_by_thread", "main"), 2),
-                                ("flight.rss_mb", ("rss_mb",), 1)):
+                                ("flight.rss_mb", ("rss_mb",), 1),
+                                ("flight.sim_cpu_percent (its sim, alone)", ("sim_cpu_percent",), 2)):
             lines.append(f"| {label} | {_fmt(_med(agent, 'flight', *path), nd)} |")
     # One agent's CPU at 50 Hz with 3 parents (the target): the scale runs' agents with 3 parents, by fleet size
     # (runs with one agent per process only: a process of several cannot be split).

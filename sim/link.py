@@ -123,7 +123,9 @@ def payload_packer(cls):
     return pack_arrays
 
 
-GRID_SLACK_S = 1e-7  # a physics time (steps x dt) may land a rounding error before a grid point, never this far
+# A physics time is t0 + steps x dt, and a real run's t0 is Unix time: its floats are 0.24 us apart, so a tick on a
+# grid point may be computed a few tenths of a us before it. 1 us of slack is far above that and far below a step.
+GRID_SLACK_S = 1e-6
 BATCH_BYTES = 1400  # a batched datagram stays below a typical 1500-byte MTU (PX4's network buffer is as small)
 
 
@@ -139,6 +141,7 @@ class Link:
         self.interval_s: dict[int, float] = dict(self.default_interval_s)
         self.next_due_s: dict[int, float] = {}
         self._next_any_s = -math.inf  # earliest next_due_s of an enabled stream: `due` is empty before it
+        self._grid_origin_s: float | None = None  # the streams' grid: multiples of each period from here
         self.sent = 0
         self.received = 0
         self.bad = 0
@@ -256,13 +259,20 @@ class Link:
         return True
 
     def due(self, now_s: float) -> list[int]:
-        """Stream ids due at now_s. Each stream's next send is the next multiple of its period on the physics
-        clock (no drift, no bursts after a late tick). Streams of one period thus fall due in the same outer
-        tick and leave in one datagram, however far apart their SET_MESSAGE_INTERVALs came: the agent's two
-        control-rate streams had taken two datagrams per period whenever its two requests (or a retry of one)
-        reached the sim in different ticks."""
+        """Stream ids due at now_s. Each stream's next send is the next multiple of its period after now_s,
+        counted from the link's first call (no drift, no bursts after a late tick). Streams of one period thus
+        fall due in the same outer tick and leave in one datagram, however far apart their SET_MESSAGE_INTERVALs
+        came: the agent's two control-rate streams had taken two datagrams per period whenever its two requests
+        (or a retry of one) reached the sim in different ticks."""
         if now_s < self._next_any_s:
             return []  # half the outer ticks at 50 Hz telemetry: skip the walk over every stream
+        origin = self._grid_origin_s
+        if origin is None:
+            origin = self._grid_origin_s = now_s
+        # Counted from the origin (exact: two nearby floats), not from Unix time, whose quotient by a period
+        # would lose the microseconds. The slack keeps a tick a rounding error before a grid point from
+        # counting as the point before it, which would send the stream again on the next tick.
+        since_s = now_s - origin + GRID_SLACK_S
         out = []
         nd = self.next_due_s
         first = math.inf
@@ -272,9 +282,7 @@ class Link:
             t = nd.get(mid)
             if t is None or now_s >= t - GRID_SLACK_S:
                 out.append(mid)
-                # The slack keeps a tick that lands a rounding error before a grid point from counting as the
-                # point before it, which would send the stream again on the next tick.
-                t = (math.floor((now_s + GRID_SLACK_S) / period) + 1) * period
+                t = origin + (math.floor(since_s / period) + 1) * period
                 nd[mid] = t
             if t < first:
                 first = t

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import pytest
 from pymavlink.dialects.v20 import common as mavlink
 
 from sim.config import SimConfig
@@ -52,11 +53,12 @@ def test_unbatched_link_sends_one_frame_per_datagram():
     assert len(tap.datagrams) == link.sent > 50
 
 
-def test_streams_of_one_rate_share_datagrams_however_their_requests_arrive():
+@pytest.mark.parametrize("t0_s", [1000.0, 1.8e9])  # a test clock; a real run's, Unix time (float steps of 0.24 us)
+def test_streams_of_one_rate_share_datagrams_however_their_requests_arrive(t0_s):
     """The agent asks for ATTITUDE_QUATERNION and LOCAL_POSITION_NED at its control rate in two commands, and
     retries one until it is acknowledged. Each request restarts its stream; on the physics-clock grid both
     still fall due in the same outer tick, so a period costs the agent one datagram to read, not two."""
-    h = Harness(SimConfig(vehicle_id=2))
+    h = Harness(SimConfig(vehicle_id=2), t0_s=t0_s)
     link = h.ap.links[0]
     interval_us = 1e6 / 50.0
     h.client.command(mavlink.MAV_CMD_SET_MESSAGE_INTERVAL, mavlink.MAVLINK_MSG_ID_ATTITUDE_QUATERNION, interval_us)
@@ -69,9 +71,10 @@ def test_streams_of_one_rate_share_datagrams_however_their_requests_arrive():
     h.run(2.0)  # 200 outer ticks of 10 ms
     parser = mavlink.MAVLink(None)
     parser.robust_parsing = True
-    by_datagram = [{m.get_type() for m in parser.parse_buffer(d) or []} for d in tap.datagrams]
-    with_aq = [kinds for kinds in by_datagram if "ATTITUDE_QUATERNION" in kinds]
-    with_lpn = [kinds for kinds in by_datagram if "LOCAL_POSITION_NED" in kinds]
-    assert len(with_aq) == len(with_lpn) == 100  # 50 Hz each over 2 s: no burst, no gap
-    assert all("LOCAL_POSITION_NED" in kinds for kinds in with_aq)  # always together
-    assert len(tap.datagrams) == 100  # the 10 Hz and slower streams ride in the same datagrams too
+    by_datagram = [parser.parse_buffer(d) or [] for d in tap.datagrams]
+    kinds = [{m.get_type() for m in msgs} for msgs in by_datagram]
+    assert len(kinds) >= 100  # 2 s of 50 Hz
+    assert all({"ATTITUDE_QUATERNION", "LOCAL_POSITION_NED"} <= k for k in kinds)  # always together, and the 10 Hz
+    # and slower streams ride in the same datagrams: one datagram per period, no more
+    boot_ms = [m.time_boot_ms for msgs in by_datagram for m in msgs if m.get_type() == "ATTITUDE_QUATERNION"]
+    assert {b - a for a, b in zip(boot_ms, boot_ms[1:], strict=False)} == {20}  # no burst, no gap

@@ -59,6 +59,7 @@ from bench.host_costs import host_costs, median_us
 from bench.scenario_gen import write
 from launcher.argtypes import at_least
 from launcher.launch import sim_argv
+from launcher.supervise import dies_with_this_process
 from sim.ports import free_udp_port
 
 VID = 8
@@ -225,7 +226,7 @@ def startup(scenario_path: Path, fleet: str) -> dict:
     sc = load_scenario(scenario_path)
     sim_port, relay_port, agent_port = free_udp_port(), free_udp_port(), free_udp_port()
     sim = subprocess.Popen(sim_argv(sys.executable, str(scenario_path), [VID], {VID: (relay_port, sim_port)}),
-                           stderr=subprocess.DEVNULL)
+                           stderr=subprocess.DEVNULL, preexec_fn=dies_with_this_process())
     sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
     sock.bind(("127.0.0.1", relay_port))
     sock.settimeout(0.05)
@@ -271,7 +272,8 @@ def startup(scenario_path: Path, fleet: str) -> dict:
             t_exec = time.monotonic()
             agent = subprocess.Popen([sys.executable, "-m", "agent.main", "--scenario", str(scenario_path),
                                       "--id", str(VID), "--mavlink", f"udpin:127.0.0.1:{agent_port}"],
-                                     stderr=subprocess.DEVNULL, stdout=subprocess.DEVNULL)
+                                     stderr=subprocess.DEVNULL, stdout=subprocess.DEVNULL,
+                                     preexec_fn=dies_with_this_process())
             first_any = first_sp = None
             end = t_exec + 15.0
             while first_sp is None and time.monotonic() < end:

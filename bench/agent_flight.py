@@ -32,6 +32,7 @@ from agent.formation import FormationPlan
 from agent.scenario import load_scenario
 from bench.scale import rss_mb
 from launcher.launch import sim_argv
+from launcher.supervise import dies_with_this_process
 from sim.ports import free_udp_port
 
 VID = 8
@@ -107,12 +108,14 @@ def flight(scenario_path: Path, seconds: float, agent_argv: list[str] | None = N
     clock = RunClock()
     try:
         sim = sim_argv(sys.executable, str(scenario_path), [VID], {VID: (agent_port, sim_port)})
-        sim_proc = subprocess.Popen(sim, stderr=subprocess.DEVNULL)
+        # Children that die with this process: a benchmark killed mid-flight leaves no sim or agent flying.
+        sim_proc = subprocess.Popen(sim, stderr=subprocess.DEVNULL, preexec_fn=dies_with_this_process())
         procs.append(sim_proc)
         agent = subprocess.Popen((agent_argv or [sys.executable, "-m", "agent.main"])
                                  + ["--scenario", str(scenario_path), "--id", str(VID),
                                     "--mavlink", f"udpin:127.0.0.1:{agent_port}"],
-                                 stderr=subprocess.DEVNULL, stdout=subprocess.DEVNULL)
+                                 stderr=subprocess.DEVNULL, stdout=subprocess.DEVNULL,
+                                 preexec_fn=dies_with_this_process())
         procs.append(agent)
         with zenoh.open(zenoh_config(sc.network)) as zs, _Parents(zs, sc, parents, clock, sc.control.rate_hz):
 

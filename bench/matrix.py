@@ -15,6 +15,7 @@ from __future__ import annotations
 import argparse
 import json
 import os
+import signal
 import statistics
 import subprocess
 import sys
@@ -22,6 +23,7 @@ import time
 from pathlib import Path
 
 from launcher.argtypes import at_least, names
+from launcher.supervise import dies_with_this_process
 
 # (vehicles, control rate Hz, Zenoh topology, simulated vehicles per sim process, agents per agent process): the
 # peer mesh where it is the launcher's default, one router where the mesh's N^2 links cost more than the extra hop
@@ -47,8 +49,9 @@ def _load1() -> float:
 def _one(bench: str, args: list[str], timeout: float) -> dict:
     row = {"bench": bench, "args": args, "load1": _load1(), "t": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime())}
     try:
+        # SIGINT, a Ctrl-C, when this process dies however it dies: the benchmark then stops what it started.
         out = subprocess.run([sys.executable, "-m", f"bench.{bench}", *args, "--json"], capture_output=True,
-                             text=True, timeout=timeout)
+                             text=True, timeout=timeout, preexec_fn=dies_with_this_process(signal.SIGINT))
         if out.returncode != 0:
             row["error"] = (out.stderr.strip().splitlines() or [f"exit {out.returncode}"])[-1]
         else:
@@ -296,7 +299,13 @@ def main(argv=None) -> int:
         except OSError as e:
             print(f"python -m bench.matrix: error: --out {a.out}: {e.strerror or e}", file=sys.stderr)
             return 2
-        run(a.out, a.runs, a.only, a.max_n, a.pause)
+        # SIGTERM as Ctrl-C: the benchmark running is stopped, its own children with it (their death signal)
+        signal.signal(signal.SIGTERM, signal.default_int_handler)
+        try:
+            run(a.out, a.runs, a.only, a.max_n, a.pause)
+        except KeyboardInterrupt:
+            print(f"python -m bench.matrix: interrupted; the runs finished before it are in {a.out}", file=sys.stderr)
+            return 130
         return 0
     try:
         print(report(a.file, a.figure))

@@ -31,6 +31,7 @@ from pathlib import Path
 from pymavlink.dialects.v20 import common as mavlink
 
 from launcher.argtypes import positive
+from launcher.supervise import dies_with_this_process
 from sim.config import Model, SimConfig
 from sim.ports import free_udp_port
 from sim.testing import Client, Harness, level_q
@@ -98,7 +99,8 @@ def real_time(seconds: float, setpoint_hz: float = 50.0, setpoint: str = "positi
         cmd = [sys.executable, "-m", "sim.main", "--scenario", str(scen), "--id", "1",
                "--bind", f"127.0.0.1:{sim_port}", "--remote", f"127.0.0.1:{client_port}"]
         # A wrapper gets its own process group: SIGINT to the group stops the sim and lets a profiler write.
-        proc = subprocess.Popen(shlex.split(wrap) + cmd, stderr=subprocess.DEVNULL, start_new_session=bool(wrap))
+        proc = subprocess.Popen(shlex.split(wrap) + cmd, stderr=subprocess.DEVNULL, start_new_session=bool(wrap),
+                                preexec_fn=dies_with_this_process())
         transport = _UdpClient(client_port, ("127.0.0.1", sim_port))
         client = Client(transport, 1)
         try:

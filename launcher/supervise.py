@@ -46,6 +46,13 @@ def _child_preexec(parent_pid: int, cpus: frozenset[int] | None = None, death_si
     return hook
 
 
+def dies_with_this_process(death_signal: int = signal.SIGTERM):
+    """preexec_fn for a child started outside a Supervisor (a benchmark's sim and agent): the kernel sends it
+    death_signal when this process dies, even by SIGKILL, so that a benchmark killed mid-run (by `bench.matrix`'s
+    timeout, or by hand) leaves nothing running."""
+    return _child_preexec(os.getpid(), death_signal=death_signal)
+
+
 def _set_nice(nice: int) -> None:
     """This process's priority, in the child between fork and exec (its own session by then). Two levels: the
     thread's nice (inherited by every thread it starts), which weighs against the threads of its own scheduling

@@ -100,6 +100,12 @@ def _med(rows: list[dict], *path):
     return statistics.median(xs) if xs else None
 
 
+def _in_formation(rows: list[dict]) -> str:
+    """The fewest vehicles flying the formation at a run's window end (bench.scale's in_formation; "-" before it)."""
+    xs = [r["in_formation"] for r in rows if isinstance(r.get("in_formation"), int)]
+    return f"{min(xs)} / {rows[0]['vehicles']}" if xs else "-"
+
+
 def _fmt(x, nd=1):
     if x is None:
         return "-"
@@ -165,8 +171,8 @@ def report(path: Path, figure: Path | None) -> str:
     lines.append("| N | rate Hz | topology | vehicles per sim / agent process | runs | achieved min / p50 Hz | "
                  "misses % | state age p50 / p99 / max ms | "
                  "e2e p50 / p99 ms | CPU agent / sim / total % | RSS agent / sim MB | Zenoh one-way p50 / p99 us "
-                 "| age p50 / Zenoh p50 | formation error m |")
-    lines.append("|---|---|---|---|---|---|---|---|---|---|---|---|---|---|")
+                 "| age p50 / Zenoh p50 | formation error m | in formation (min of the runs) |")
+    lines.append("|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|")
     for (n, hz, topo, k, ka), rs in sorted(scale.items(), key=lambda kv: (-kv[0][1], kv[0][0], *kv[0][2:])):
         age50, z50 = _med(rs, "state_age_ms", "p50"), _med(rs, "zenoh_baseline_us", "one_way_p50")
         ratio = None if not (age50 and z50) else age50 * 1e3 / z50
@@ -181,7 +187,7 @@ def report(path: Path, figure: Path | None) -> str:
             f"{_fmt(_med(rs, 'cpu_percent', 'total'))}{_router(rs)} | {_fmt(_med(rs, 'rss_mb', 'agent_max'))} / "
             f"{_fmt(_med(rs, 'rss_mb', 'sim_max'))} | {_fmt(z50, 0)} / "
             f"{_fmt(_med(rs, 'zenoh_baseline_us', 'one_way_p99'), 0)}"
-            f" | {_fmt(ratio, 1)}x | {_fmt(_med(rs, 'formation_error_final_m'), 3)} |")
+            f" | {_fmt(ratio, 1)}x | {_fmt(_med(rs, 'formation_error_final_m'), 3)} | {_in_formation(rs)} |")
     inproc = {}
     for r in ok:
         if r["bench"] == "inproc":

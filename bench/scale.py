@@ -21,6 +21,9 @@ Figures (all over the window):
 - topology (`--topology`): "mesh", every session a Zenoh peer of every other (the launcher's default), or
   "router", every session (agents, operator, the baseline pair) a client of one `formation router` process,
   whose CPU is in the total and in router_cpu_percent. "auto" (default): the mesh up to 16 vehicles.
+- in_formation: vehicles whose last status at the window's end shows them flying the formation (phase FORMATION,
+  not degraded, no failsafe). Below N, the other figures are not a working fleet's: a saturated machine keeps the
+  agents' rate and the age of the samples that do arrive while others are dropped, and agents hold for lost parents.
 """
 
 from __future__ import annotations
@@ -221,6 +224,10 @@ def run(n: int, rate_hz: float, duration_s: float, port_offset: int = 5000, log=
             for h, key in ((age, "age"), (e2e, "e2e")):
                 for k, v in _hist_diff((a.get("probe") or {}).get(key), (b.get("probe") or {}).get(key)).items():
                     h[k] = h.get(k, 0) + v
+        # Flying the formation at the window's end, by each vehicle's last status: a saturated fleet keeps its rate
+        # and its fresh samples' age while its agents lose parents (samples dropped on the way) and hold.
+        in_formation = sum(1 for vid in sc.ids if (b := st1.get(vid)) is not None and b.get("phase") == "FORMATION"
+                           and b.get("degraded") is None and b.get("failsafe") is None)
         zrows = json.loads(zfile.read_text()) if zfile.exists() else []
         zlat = [lat * 1e6 for t, lat in zrows if wall0 <= t <= wall1]
         age_s, e2e_s = hist_stats_ms(age), hist_stats_ms(e2e)
@@ -251,13 +258,16 @@ def run(n: int, rate_hz: float, duration_s: float, port_offset: int = 5000, log=
             "sims_per_process": sims_per_process, "agents_per_process": agents_per_process, "pin_cpus": pin_cpus,
             # agents whose statuses bracket the window (the rate, miss and probe figures are theirs), and processes
             # that exited meanwhile: a run with fewer than N or any exit is not a whole fleet's figure
-            "agents_reporting": len(rates), "exited": len(problems),
+            "agents_reporting": len(rates), "exited": len(problems), "in_formation": in_formation,
             "router_cpu_percent": round(sum(cpu[p] for p in others), 2) if others else None,  # in the total
         }
         log("cpu % per agent process: " + ", ".join(f"{name}: {cpu[pid]:.2f}" for name, pid in agents.items()))
         log("cpu % per sim process: " + ", ".join(f"{name}: {cpu[pid]:.2f}" for name, pid in sims.items()))
         if len(rates) < n or problems:
             log(f"warning: statuses of {len(rates)}/{n} agents; problems: {problems}")
+        if in_formation < n:
+            log(f"warning: {n - in_formation} of {n} vehicles not flying the formation at the window's end "
+                "(holding for lost parents, or not started)")
         return res
 
 

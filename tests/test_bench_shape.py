@@ -68,8 +68,9 @@ def test_scale_shape(n, topology, sims_per_process, agents_per_process, pin):
     assert set(r) == {"vehicles", "rate_hz", "duration_s", "achieved_rate_hz", "deadline_miss_fraction",
                       "state_age_ms", "e2e_latency_ms", "cpu_percent", "rss_mb", "zenoh_baseline_us",
                       "formation_error_final_m", "topology", "router_cpu_percent", "sim_kernel",
-                      "sims_per_process", "agents_per_process", "agents_reporting", "exited", "pin_cpus"}
-    assert r["agents_reporting"] == n and r["exited"] == 0
+                      "sims_per_process", "agents_per_process", "agents_reporting", "exited", "pin_cpus",
+                      "in_formation"}
+    assert r["agents_reporting"] == n and r["exited"] == 0 and r["in_formation"] == n
     assert r["sims_per_process"] == sims_per_process and r["cpu_percent"]["sim_mean"] > 0 and r["pin_cpus"] == pin
     assert r["agents_per_process"] == agents_per_process and r["cpu_percent"]["agent_mean"] > 0
     # the mean CPU by parent count needs an agent per process (a process of two cannot be split)

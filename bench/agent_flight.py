@@ -30,7 +30,7 @@ from agent.bus import ZenohBus, cmd_key, status_key, zenoh_config
 from agent.clock import RunClock
 from agent.formation import FormationPlan
 from agent.scenario import load_scenario
-from bench.scale import rss_mb
+from bench.scale import flying_formation, rss_mb
 from launcher.launch import sim_argv
 from launcher.supervise import dies_with_this_process
 from sim.ports import free_udp_port
@@ -137,8 +137,7 @@ def flight(scenario_path: Path, seconds: float, agent_argv: list[str] | None = N
             send("takeoff")
             _wait_for(statuses, lambda st: st.get("phase") == "READY", 30.0, "take off")
             send("start", start_t=clock.now() + 0.5)
-            _wait_for(statuses, lambda st: st.get("phase") == "FORMATION" and st.get("degraded") is None, 10.0,
-                      "fly in formation")
+            _wait_for(statuses, flying_formation, 10.0, "fly in formation")
             time.sleep(WARMUP_S)
             t0, cpu0, sim0 = time.monotonic(), thread_cpu_ns(agent.pid), thread_cpu_ns(sim_proc.pid)
             time.sleep(seconds)
@@ -156,7 +155,7 @@ def flight(scenario_path: Path, seconds: float, agent_argv: list[str] | None = N
             except subprocess.TimeoutExpired:
                 p.kill()
                 p.wait()
-    if st.get("phase") != "FORMATION" or st.get("degraded") is not None or st.get("failsafe") is not None:
+    if not flying_formation(st):
         raise RuntimeError(f"the agent left formation during the measurement: phase {st.get('phase')}, "
                            f"degraded {st.get('degraded')}, failsafe {st.get('failsafe')}")
     wall_ns = (t1 - t0) * 1e9

@@ -226,8 +226,7 @@ def run(n: int, rate_hz: float, duration_s: float, port_offset: int = 5000, log=
                     h[k] = h.get(k, 0) + v
         # Flying the formation at the window's end, by each vehicle's last status: a saturated fleet keeps its rate
         # and its fresh samples' age while its agents lose parents (samples dropped on the way) and hold.
-        in_formation = sum(1 for vid in sc.ids if (b := st1.get(vid)) is not None and b.get("phase") == "FORMATION"
-                           and b.get("degraded") is None and b.get("failsafe") is None)
+        in_formation = sum(1 for vid in sc.ids if (b := st1.get(vid)) is not None and flying_formation(b))
         zrows = json.loads(zfile.read_text()) if zfile.exists() else []
         zlat = [lat * 1e6 for t, lat in zrows if wall0 <= t <= wall1]
         age_s, e2e_s = hist_stats_ms(age), hist_stats_ms(e2e)
@@ -269,6 +268,11 @@ def run(n: int, rate_hz: float, duration_s: float, port_offset: int = 5000, log=
             log(f"warning: {n - in_formation} of {n} vehicles not flying the formation at the window's end "
                 "(holding for lost parents, or not started)")
         return res
+
+
+def flying_formation(status: dict) -> bool:
+    """An agent's status says it flies the formation: phase FORMATION, not degraded (holding), no failsafe."""
+    return status.get("phase") == "FORMATION" and status.get("degraded") is None and status.get("failsafe") is None
 
 
 def _by_parents(sc, agent_vehicles: dict[int, list[int]], cpu: dict[int, float]) -> dict[str, float]:

@@ -5,8 +5,10 @@
 
 Several vehicles' agents in one process (a simulation of many vehicles on one machine; onboard, one agent is one
 process): repeat --id, and give --mavlink and --zenoh once per --id, in the same order, or not at all. Each agent
-keeps its own Zenoh session and MAVLink link, as in a process of its own; they share the process's wake-ups (they
-tick back to back at each deadline, agent.loop.run_agents) and Zenoh's runtime threads.
+keeps its own MAVLink link, keys, liveliness token and queryables, as in a process of its own; agents given the same
+Zenoh config (no --zenoh: the scenario's [network]) share one Zenoh session, those given different files (a
+certificate per vehicle) have one each. They share the process's wake-ups (they tick back to back at each deadline,
+agent.loop.run_agents) and Zenoh's runtime threads.
 
 Bad input: one line on stderr, exit status 2 (no traceback). A resource that cannot be opened (MAVLink
 port in use, Zenoh endpoint) -> one line, exit 1. SIGINT / SIGTERM: the airborne vehicle is handed to
@@ -112,12 +114,20 @@ def main(argv: list[str] | None = None) -> int:
 
         stopped = stop_on_signals(signal.SIGINT, signal.SIGTERM)
         agents = []
-        for vehicle, cfg, link in zip(vehicles, cfgs, links, strict=True):
-            try:
-                session = zenoh.open(cfg)
-            except Exception as exc:
-                return _fail(f"cannot open the Zenoh session: {zenoh_error_text(exc)}", 1)
-            stack.enter_context(session)
+        sessions: dict[str | None, object] = {}
+        for i, (vehicle, cfg, link) in enumerate(zip(vehicles, cfgs, links, strict=True)):
+            # Agents given one config (none: the scenario's [network]) share one session, as Zenoh intends one
+            # per process: a sample for several of them crosses the network once, and a sibling's state is
+            # delivered inside its put. Different files (a certificate per vehicle) keep a session each.
+            zkey = args.zenoh[i] if args.zenoh else None
+            session = sessions.get(zkey)
+            if session is None:
+                try:
+                    session = zenoh.open(cfg)
+                except Exception as exc:
+                    return _fail(f"cannot open the Zenoh session: {zenoh_error_text(exc)}", 1)
+                stack.enter_context(session)
+                sessions[zkey] = session
             bus = ZenohBus(session, sc.fleet, vehicle.id, [e.parent for e in sc.parents(vehicle.id)], clock)
             agents.append(Agent(sc, vehicle.id, bus, clock, link, on_exit=args.on_exit))
         try:

@@ -138,7 +138,7 @@ def build_parser() -> argparse.ArgumentParser:
                     "formation-sim process (default 1, as PX4 SITL runs one instance per vehicle; more share "
                     "wake-ups and save CPU, docs/PERFORMANCE.md)")
     la.add_argument("--agents-per-process", type=int, default=1, metavar="K", help="run K vehicles' agents in each "
-                    "formation-agent process, each with its own Zenoh session and MAVLink link (default 1, as "
+                    "formation-agent process, sharing one Zenoh session, a MAVLink link each (default 1, as "
                     "onboard; more share wake-ups and save CPU in a simulation on one machine, docs/PERFORMANCE.md)")
     la.add_argument("--pin-cpus", action="store_true", help="confine vehicle i's agent and simulator to CPU "
                     "(i - 1) mod the CPUs this launcher may use, so each pair shares one CPU's caches")

@@ -3,6 +3,7 @@ formation-sim over UDP and Zenoh flown with send_command; SIGINT / SIGTERM -> ho
 
 from __future__ import annotations
 
+import json
 import os
 import signal
 import subprocess
@@ -313,3 +314,45 @@ def test_link_against_formation_sim_process(fleet, spawn):
         assert link.p_world[2] == pytest.approx(0.0, abs=0.1)
     finally:
         link.close()
+
+
+def _router_sessions(s) -> list[dict]:
+    """The client sessions attached to the router session `s` (its admin space)."""
+    for rep in s.get(f"@/{s.zid()}/router", timeout=2.0):
+        if rep.ok is not None:
+            return [x for x in json.loads(rep.ok.payload.to_string())["sessions"] if x["whatami"] == "client"]
+    raise AssertionError("the router's admin space did not answer")
+
+
+@pytest.mark.parametrize("own_files", [False, True], ids=["one config", "a config file each"])
+def test_agents_of_one_process_share_one_session_unless_each_has_its_own_config(fleet, spawn, tmp_path,
+                                                                              own_files):
+    """`--id 1 --id 2 --id 3` on the scenario's [network]: one Zenoh session for the three (a sample for all of them
+    crosses the network once, a sibling's state is delivered inside its put), seen as one client link at the
+    router. With a `--zenoh` file each (a certificate per vehicle, docs/SECURITY.md), three sessions."""
+    import socket
+
+    from sim.ports import free_port
+
+    name, path = fleet
+    endpoint = f"tcp/127.0.0.1:{free_port(socket.SOCK_STREAM)}"
+    with open(path, "a") as f:
+        f.write(f'[network]\nmode = "client"\nlisten = []\nconnect = ["{endpoint}"]\nmulticast = false\n')
+    extra = []
+    if own_files:
+        for vid in (1, 2, 3):
+            zf = tmp_path / f"z{vid}.json5"
+            zf.write_text(json.dumps({"mode": "client", "connect": {"endpoints": [endpoint]},
+                                      "listen": {"endpoints": []}, "scouting": {"multicast": {"enabled": False}}}))
+            extra += ["--zenoh", str(zf)]
+    rc = zenoh.Config()
+    rc.insert_json5("mode", '"router"')
+    rc.insert_json5("listen/endpoints", f'["{endpoint}"]')
+    rc.insert_json5("scouting/multicast/enabled", "false")
+    rc.insert_json5("adminspace/enabled", "true")
+    with zenoh.open(rc) as s:
+        w = Watcher(s, name)
+        spawn(agent_cmd(path, 1, "--id", "2", "--id", "3", *extra))
+        w.wait(lambda st: all(i in st for i in (1, 2, 3)), 15.0)
+        clients = _router_sessions(s)
+        assert len(clients) == (3 if own_files else 1), clients

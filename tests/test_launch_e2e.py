@@ -146,8 +146,8 @@ def test_two_vehicles_in_one_sim_process_fly_the_same_formation(tmp_path):
 
 @pytest.mark.slow
 def test_every_agent_in_one_process_flies_the_same_formation(tmp_path):
-    """--agents-per-process: the agents of vehicles 1-3 in one formation-agent process (each with its own Zenoh
-    session and MAVLink link), a sim per vehicle: the same formation as one agent per process."""
+    """--agents-per-process: the agents of vehicles 1-3 in one formation-agent process (one Zenoh session, a
+    MAVLink link each), a sim per vehicle: the same formation as one agent per process."""
     out = tmp_path / "a3"
     marker = str(out / "scenario.toml")
     try:

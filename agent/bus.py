@@ -19,8 +19,9 @@ then every agent's, and the agents stopped in their status put for 10 s and more
 bulk traffic of other tools should stay at DATA_LOW or BACKGROUND.
 
 A vehicle hears its neighbourhood, not the fleet: it subscribes only to its parents' state keys and
-liveliness tokens (plus the command key). Parents' states reach Python through a ring per parent (Zenoh
-keeps the newest STATE_RING) and a pump thread; the other callbacks never block. Both append (receive time,
+liveliness tokens (plus the command key). Parents' states from other processes reach Python through a ring per
+parent (Zenoh keeps the newest STATE_RING) and a pump thread; a parent's in this process, on this session (several
+agents in one process), through a callback that its own put runs. The other callbacks never block. Both append (receive time,
 bytes) to bounded deques (latest-value semantics; the oldest falls off) that the control loop drains each tick.
 """
 
@@ -233,8 +234,15 @@ class ZenohBus:
             # A ring (the newest STATE_RING samples, in Rust) drained by a pump thread, not a callback: zenoh-python
             # runs callbacks from an unbounded queue, and a consumer starved of CPU then reads samples seconds old
             # (measured: 2.9 s after 4 s of a 1 kHz stream into a 4 ms consumer; 8-14 ms through a ring of 8).
-            sub = session.declare_subscriber(state_key(fleet, p), zenoh.handlers.RingChannel(STATE_RING))
+            sub = session.declare_subscriber(state_key(fleet, p), zenoh.handlers.RingChannel(STATE_RING),
+                                             allowed_origin=zenoh.Locality.REMOTE)
             self.subs.append(sub)
+            # A parent in this process, on this session (formation-agent --id A --id B ...): its put runs this
+            # callback on the spot, in its own tick, so a child ticking after it in the same round uses the new
+            # state, not the one of the round before (through the ring, the pump would wake too late for that).
+            self.subs.append(session.declare_subscriber(
+                state_key(fleet, p), zenoh.handlers.Callback(self._local_state(p), indirect=False),
+                allowed_origin=zenoh.Locality.SESSION_LOCAL))
             self._pumps.append(threading.Thread(target=self._pump_states, args=(p, sub.handler), daemon=True,
                                                 name=f"state-{p}"))
             self.subs.append(session.liveliness().declare_subscriber(alive_key(fleet, p), self._on_alive,
@@ -256,6 +264,14 @@ class ZenohBus:
                 states.append((parent, now(), sample.payload.to_bytes()))
         except closed:
             return
+
+    def _local_state(self, parent: int) -> Callable:
+        states, now = self._inboxes[parent], self.clock.now
+
+        def on_state(sample) -> None:  # the putting thread, inside its put: stamp and append, nothing more
+            states.append((parent, now(), sample.payload.to_bytes()))
+
+        return on_state
 
     # Callbacks run on Zenoh's threads: only take bytes and append (deque.append is atomic under the GIL).
 

@@ -224,12 +224,14 @@ def test_one_process_of_two_agents_hands_both_over_and_exits_within_2s(fleet, sp
 
 @pytest.mark.parametrize("grouped", [False, True], ids=["an agent per process", "three agents in one process"])
 def test_fleet_with_real_formation_sim(fleet, spawn, grouped):
-    """Virtual leader + two followers (agents) + two formation-sim processes, all over UDP and Zenoh."""
+    """Virtual leader + two followers (agents) + two formation-sim processes, all over UDP and Zenoh. Grouped, each
+    child ticks after its parent in the process's round and uses the state that parent published in that round."""
     name, path = fleet
     epoch, speed = time.time(), 1.0
     clock_args = ["--speed", str(speed), "--epoch", repr(epoch)]
+    probe = {"env": dict(os.environ, FORMATION_PROBE="1")}  # e2e latency histograms in the statuses
     if not grouped:
-        spawn(agent_cmd(path, 1, *clock_args))
+        spawn(agent_cmd(path, 1, *clock_args), **probe)
     urls = {1: "udpin:127.0.0.1:9"}  # vehicle 1 is virtual: a grouped process takes one URL per --id, unused here
     for vid in (2, 3):
         pa, ps = free_udp_port(), free_udp_port()
@@ -237,10 +239,10 @@ def test_fleet_with_real_formation_sim(fleet, spawn, grouped):
                f"127.0.0.1:{ps}", "--remote", f"127.0.0.1:{pa}", *clock_args])
         urls[vid] = f"udpin:127.0.0.1:{pa}"
         if not grouped:
-            spawn(agent_cmd(path, vid, "--mavlink", urls[vid], *clock_args))
+            spawn(agent_cmd(path, vid, "--mavlink", urls[vid], *clock_args), **probe)
     if grouped:
         spawn(agent_cmd(path, 1, "--id", "2", "--id", "3", *[a for vid in (1, 2, 3) for a in ("--mavlink", urls[vid])],
-                        *clock_args))
+                        *clock_args), **probe)
     clock = RunClock(speed, epoch)
     with zenoh.open(zcfg()) as s:
         w = Watcher(s, name)
@@ -259,10 +261,24 @@ def test_fleet_with_real_formation_sim(fleet, spawn, grouped):
             assert c["state_age_ms"]["p50"] < 10.0, c
             assert st[i]["mode"] == "OFFBOARD" and st[i]["armed"] and st[i]["failsafe"] is None
             assert 45.0 < st[i]["loop"]["rate_hz"] < 55.0, st[i]["loop"]
-        print("\nstatus 3:", st[3]["comms"], st[3]["loop"])
+        e2e_p50_ms = {i: _p50_ms(st[i]["probe"]["e2e"]) for i in (2, 3)}
+        print("\nstatus 3:", st[3]["comms"], st[3]["loop"], "e2e p50 ms:", e2e_p50_ms)
+        if grouped:  # the same round: a tick's time, not the 20 ms period that a state sent through the ring waits
+            assert all(v < 3.0 for v in e2e_p50_ms.values()), e2e_p50_ms
         r = send_command(name, "land", zenoh_config=zcfg(), clock=clock)
         assert r.missing == ()
         w.wait(lambda st: all(st[i]["phase"] == "LANDED" for i in (1, 2, 3)), 20.0)
+
+
+def _p50_ms(hist: dict) -> float:
+    """The median of a status's probe histogram (agent/probe.py: 0.1 ms bins, keys as strings after msgpack)."""
+    bins = sorted((int(b), n) for b, n in hist.items())
+    half, seen = sum(n for _, n in bins) / 2.0, 0
+    for b, n in bins:
+        seen += n
+        if seen >= half:
+            return b * 0.1
+    raise AssertionError("an empty histogram")
 
 
 def test_link_against_formation_sim_process(fleet, spawn):

@@ -21,8 +21,9 @@ bulk traffic of other tools should stay at DATA_LOW or BACKGROUND.
 A vehicle hears its neighbourhood, not the fleet: it subscribes only to its parents' state keys and
 liveliness tokens (plus the command key). Parents' states from other processes reach Python through a ring per
 parent (Zenoh keeps the newest STATE_RING) and a pump thread; a parent's in this process, on this session (several
-agents in one process), through a callback that its own put runs. The other callbacks never block. Both append (receive time,
-bytes) to bounded deques (latest-value semantics; the oldest falls off) that the control loop drains each tick.
+agents in one process), through a callback that its own put runs. The other callbacks never block. All append
+(receive time, bytes) to bounded deques (latest-value semantics; the oldest falls off) that the control loop drains
+each tick.
 """
 
 from __future__ import annotations

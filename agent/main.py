@@ -86,11 +86,17 @@ def main(argv: list[str] | None = None) -> int:
     from agent.mavlink_link import MavlinkLink, link_frame_options
     from agent.mavlink_transport import default_url, open_transport
 
-    cfgs = []
-    for i in range(len(ids)):
-        zfile = args.zenoh[i] if args.zenoh else None
+    # One Zenoh config per distinct --zenoh file (None: the scenario's [network]), and one session per config:
+    # agents given one config share a session, as Zenoh intends one per process (a sample for several of them
+    # crosses the network once, a sibling's state is delivered inside its put); a file each (a certificate per
+    # vehicle) keeps a session each.
+    zfiles = args.zenoh or [None] * len(ids)
+    cfgs = {}
+    for zfile in zfiles:
+        if zfile in cfgs:
+            continue
         try:
-            cfgs.append(zenoh_config(sc.network, zfile))
+            cfgs[zfile] = zenoh_config(sc.network, zfile)
         except Exception as exc:  # zenoh raises ZError for a bad or missing file
             return _fail(f"--zenoh {zfile}: {zenoh_error_text(exc)}")
 
@@ -114,20 +120,16 @@ def main(argv: list[str] | None = None) -> int:
 
         stopped = stop_on_signals(signal.SIGINT, signal.SIGTERM)
         agents = []
-        sessions: dict[str | None, object] = {}
-        for i, (vehicle, cfg, link) in enumerate(zip(vehicles, cfgs, links, strict=True)):
-            # Agents given one config (none: the scenario's [network]) share one session, as Zenoh intends one
-            # per process: a sample for several of them crosses the network once, and a sibling's state is
-            # delivered inside its put. Different files (a certificate per vehicle) keep a session each.
-            zkey = args.zenoh[i] if args.zenoh else None
-            session = sessions.get(zkey)
+        sessions = {}
+        for vehicle, zfile, link in zip(vehicles, zfiles, links, strict=True):
+            session = sessions.get(zfile)
             if session is None:
                 try:
-                    session = zenoh.open(cfg)
+                    session = zenoh.open(cfgs[zfile])
                 except Exception as exc:
                     return _fail(f"cannot open the Zenoh session: {zenoh_error_text(exc)}", 1)
                 stack.enter_context(session)
-                sessions[zkey] = session
+                sessions[zfile] = session
             bus = ZenohBus(session, sc.fleet, vehicle.id, [e.parent for e in sc.parents(vehicle.id)], clock)
             agents.append(Agent(sc, vehicle.id, bus, clock, link, on_exit=args.on_exit))
         try:

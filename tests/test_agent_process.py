@@ -19,6 +19,7 @@ from agent import wire
 from agent.clock import RunClock
 from agent.command import send_command
 from agent.mavlink_transport import open_transport
+from bench.scale import hist_stats_ms
 from sim.ports import free_udp_port
 from tests.test_agent_fakepx4 import FakePX4
 
@@ -261,24 +262,13 @@ def test_fleet_with_real_formation_sim(fleet, spawn, grouped):
             assert c["state_age_ms"]["p50"] < 10.0, c
             assert st[i]["mode"] == "OFFBOARD" and st[i]["armed"] and st[i]["failsafe"] is None
             assert 45.0 < st[i]["loop"]["rate_hz"] < 55.0, st[i]["loop"]
-        e2e_p50_ms = {i: _p50_ms(st[i]["probe"]["e2e"]) for i in (2, 3)}
+        e2e_p50_ms = {i: hist_stats_ms(st[i]["probe"]["e2e"])["p50"] for i in (2, 3)}
         print("\nstatus 3:", st[3]["comms"], st[3]["loop"], "e2e p50 ms:", e2e_p50_ms)
         if grouped:  # the same round: a tick's time, not the 20 ms period that a state sent through the ring waits
             assert all(v < 3.0 for v in e2e_p50_ms.values()), e2e_p50_ms
         r = send_command(name, "land", zenoh_config=zcfg(), clock=clock)
         assert r.missing == ()
         w.wait(lambda st: all(st[i]["phase"] == "LANDED" for i in (1, 2, 3)), 20.0)
-
-
-def _p50_ms(hist: dict) -> float:
-    """The median of a status's probe histogram (agent/probe.py: 0.1 ms bins, keys as strings after msgpack)."""
-    bins = sorted((int(b), n) for b, n in hist.items())
-    half, seen = sum(n for _, n in bins) / 2.0, 0
-    for b, n in bins:
-        seen += n
-        if seen >= half:
-            return b * 0.1
-    raise AssertionError("an empty histogram")
 
 
 def test_link_against_formation_sim_process(fleet, spawn):

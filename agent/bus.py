@@ -19,11 +19,17 @@ then every agent's, and the agents stopped in their status put for 10 s and more
 bulk traffic of other tools should stay at DATA_LOW or BACKGROUND.
 
 A vehicle hears its neighbourhood, not the fleet: it subscribes only to its parents' state keys and
-liveliness tokens (plus the command key). Parents' states from other processes reach Python through a ring per
-parent (Zenoh keeps the newest STATE_RING) and a pump thread; a parent's in this process, on this session (several
-agents in one process), through a callback that its own put runs. The other callbacks never block. All append
-(receive time, bytes) to bounded deques (latest-value semantics; the oldest falls off) that the control loop drains
-each tick.
+liveliness tokens (plus the command key). Parents' states from other processes wait in a ring per parent (Zenoh
+keeps the newest STATE_RING). How they leave it is the scenario's `[comms] state_intake`:
+- "arrival" (the default): a pump thread per parent takes each sample as it comes and stamps it then, so a state's
+  age (receive time minus the sender's t) is the transport's delay;
+- "tick": the control loop empties the rings itself at each tick, stamped with the tick's time. No pump threads
+  and no thread wake-up per sample (about 0.5 % of a core less for 3 parents at 50 Hz, docs/PERFORMANCE.md), but
+  the age then includes the wait for the tick (up to a control period). The controller uses the same samples
+  either way: the newest at the tick.
+A parent's state in this process, on this session (several agents in one process), comes through a callback that
+its own put runs. The other callbacks never block. All append (receive time, bytes) to bounded deques
+(latest-value semantics; the oldest falls off) that the control loop drains each tick.
 """
 
 from __future__ import annotations
@@ -39,9 +45,10 @@ from typing import Protocol
 import msgpack
 
 from agent.clock import Clock
+from agent.scenario import STATE_INTAKES
 
 INBOX = 8  # samples kept per parent between two ticks: only the newest valid one is used
-STATE_RING = 4  # samples Zenoh holds per parent until the pump thread takes them (the oldest falls off)
+STATE_RING = 4  # samples Zenoh holds per parent until they are taken (pump or tick); the oldest falls off
 CMD_INBOX = 64
 
 
@@ -202,8 +209,12 @@ def zenoh_config(network=None, config_file: str | None = None):
 class ZenohBus:
     """The Bus on an open zenoh.Session (the caller owns the session: `with zenoh.open(cfg) as s:`)."""
 
-    def __init__(self, session, fleet: str, vid: int, parents: Iterable[int], clock: Clock):
+    def __init__(self, session, fleet: str, vid: int, parents: Iterable[int], clock: Clock, *,
+                 state_intake: str = "arrival"):
         import zenoh
+
+        if state_intake not in STATE_INTAKES:
+            raise ValueError(f"state_intake must be one of {', '.join(STATE_INTAKES)}, not {state_intake!r}")
 
         self._z = zenoh
         self.s = session
@@ -231,6 +242,7 @@ class ZenohBus:
         self.token = session.liveliness().declare_token(alive_key(fleet, vid))
         self.subs = []
         self._pumps: list[threading.Thread] = []
+        self._rings: list[tuple[int, object]] = []  # state_intake "tick": (parent, its ring), emptied by drain_states
         for p in self.parents:
             # A ring (the newest STATE_RING samples, in Rust) drained by a pump thread, not a callback: zenoh-python
             # runs callbacks from an unbounded queue, and a consumer starved of CPU then reads samples seconds old
@@ -244,8 +256,11 @@ class ZenohBus:
             self.subs.append(session.declare_subscriber(
                 state_key(fleet, p), zenoh.handlers.Callback(self._local_state(p), indirect=False),
                 allowed_origin=zenoh.Locality.SESSION_LOCAL))
-            self._pumps.append(threading.Thread(target=self._pump_states, args=(p, sub.handler), daemon=True,
-                                                name=f"state-{p}"))
+            if state_intake == "tick":
+                self._rings.append((p, sub.handler))
+            else:
+                self._pumps.append(threading.Thread(target=self._pump_states, args=(p, sub.handler), daemon=True,
+                                                    name=f"state-{p}"))
             self.subs.append(session.liveliness().declare_subscriber(alive_key(fleet, p), self._on_alive,
                                                                      history=True))
         self.subs.append(session.declare_subscriber(cmd_key(fleet), self._on_cmd))
@@ -325,6 +340,11 @@ class ZenohBus:
 
     def drain_states(self):
         out = []
+        if self._rings:  # state_intake "tick": received now, as far as this agent can tell
+            now = self.clock.now()
+            for p, ring in self._rings:
+                while (sample := ring.try_recv()) is not None:
+                    out.append((p, now, sample.payload.to_bytes()))
         for q in self._inboxes.values():
             out += _drain(q)
         return out
@@ -368,6 +388,7 @@ class ZenohBus:
             except Exception:  # already closed with the session
                 pass
         self.subs = []
+        self._rings = []
         for t in self._pumps:  # their rings are closed now: each returns from recv() at once
             t.join(timeout=1.0)
 

@@ -130,7 +130,8 @@ def main(argv: list[str] | None = None) -> int:
                     return _fail(f"cannot open the Zenoh session: {zenoh_error_text(exc)}", 1)
                 stack.enter_context(session)
                 sessions[zfile] = session
-            bus = ZenohBus(session, sc.fleet, vehicle.id, [e.parent for e in sc.parents(vehicle.id)], clock)
+            bus = ZenohBus(session, sc.fleet, vehicle.id, [e.parent for e in sc.parents(vehicle.id)], clock,
+                           state_intake=sc.comms.state_intake)
             agents.append(Agent(sc, vehicle.id, bus, clock, link, on_exit=args.on_exit))
         try:
             run_agents(agents, stopped)

@@ -18,6 +18,7 @@ from typing import Any
 ROLES = ("virtual", "leader", "follower")
 SETPOINT_KINDS = ("attitude", "accel")
 LOST_ACTIONS = ("hold", "land")
+STATE_INTAKES = ("arrival", "tick")  # [comms] state_intake: how parents' states leave Zenoh (agent.bus)
 ANTI_WINDUP_MODES = ("none", "conditional", "clamp", "both")
 CENTRE_TYPES = ("static", "waypoints", "shuttle")
 POSITION_SOURCES = ("local", "global")
@@ -74,6 +75,10 @@ class Comms:
     lost_after: float = 0.5  # s of extrapolation before a parent counts as lost
     lost_action: str = "hold"  # "hold" (PX4 AUTO.LOITER) | "land"
     max_clock_offset_ms: float = 20.0  # `start` is refused while a parent's clock is further off than this
+    # How parents' states from other processes are taken in (agent.bus): "arrival", stamped by a thread as each
+    # comes (state age = the transport's delay), or "tick", taken by the control loop at its tick (no thread per
+    # parent, ~0.5 % of a core less onboard; the age then includes the wait for the tick).
+    state_intake: str = "arrival"
 
 
 @dataclass(frozen=True)
@@ -538,7 +543,8 @@ def _comms(r: _Reader | None) -> Comms:
     out = Comms(stale_after=r.number("stale_after", d.stale_after, positive=True),
                 lost_after=r.number("lost_after", d.lost_after, positive=True),
                 lost_action=r.string("lost_action", d.lost_action, choices=LOST_ACTIONS),
-                max_clock_offset_ms=r.number("max_clock_offset_ms", d.max_clock_offset_ms, positive=True))
+                max_clock_offset_ms=r.number("max_clock_offset_ms", d.max_clock_offset_ms, positive=True),
+                state_intake=r.string("state_intake", d.state_intake, choices=STATE_INTAKES))
     if out.stale_after is not None and out.stale_after > out.lost_after:
         raise r.fail("stale_after", f"must not exceed lost_after ({out.lost_after:g} s)")
     r.done()

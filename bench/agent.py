@@ -32,6 +32,8 @@ scenario loaded, Zenoh open). Median of --startup-runs runs.
 
 Flight (`flight`, `--flight-seconds S`, 0 to skip): one real agent with three parents in formation flight against a
 real sim, alone on the machine; its whole process's CPU, by thread, RSS and loop rate (bench/agent_flight.py).
+`flight_tick`: the same flight right after it, with `[comms] state_intake = "tick"` (the control loop takes the
+parents' states from Zenoh at its tick: no pump thread per parent, agent/bus.py).
 """
 
 from __future__ import annotations
@@ -343,9 +345,10 @@ def _measure(a) -> dict:
         res["host_us"] = host_costs(LOOP_SCALE, REPS)
         runs = [startup(path, fleet) for _ in range(a.startup_runs)]
         if a.flight_seconds > 0:
-            flight_path = Path(d) / "flight8.toml"
-            write(flight_path, 8, rate_hz=50.0, duration_s=600.0, fleet=fleet)
-            res["flight"] = flight(flight_path, 1.0 if a.quick else a.flight_seconds)
+            for key, intake in (("flight", "arrival"), ("flight_tick", "tick")):
+                flight_path = Path(d) / f"flight8-{intake}.toml"
+                write(flight_path, 8, rate_hz=50.0, duration_s=600.0, fleet=fleet, state_intake=intake)
+                res[key] = flight(flight_path, 1.0 if a.quick else a.flight_seconds)
         if a.sections:
             res["tick_sections"] = tick_sections(tick_path, Path(d), 1.0 if a.quick else max(a.flight_seconds, 5.0))
     res["startup_to_first_setpoint_s"] = round(statistics.median(r["to_first_setpoint_s"] for r in runs), 3)

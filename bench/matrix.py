@@ -208,11 +208,14 @@ def report(path: Path, figure: Path | None) -> str:
         for cost in ("syscall", "udp_send_recv", "thread_wake"):  # the host's prices (bench/host_costs.py)
             lines.append(f"| host_us.{cost} | {_fmt(_med(agent, 'host_us', cost), 2)} |")
         # One agent alone, 3 parents at 50 Hz (bench/agent_flight.py): the onboard figure of the target.
-        for label, path, nd in (("flight.cpu_percent (one agent alone)", ("cpu_percent",), 2),
-                                ("flight.main_thread_percent", ("cpu_percent_by_thread", "main"), 2),
-                                ("flight.rss_mb", ("rss_mb",), 1),
-                                ("flight.sim_cpu_percent (its sim, alone)", ("sim_cpu_percent",), 2)):
-            lines.append(f"| {label} | {_fmt(_med(agent, 'flight', *path), nd)} |")
+        for label, key, path, nd in (
+                ("flight.cpu_percent (one agent alone)", "flight", ("cpu_percent",), 2),
+                ("flight.main_thread_percent", "flight", ("cpu_percent_by_thread", "main"), 2),
+                ("flight.rss_mb", "flight", ("rss_mb",), 1),
+                ("flight.sim_cpu_percent (its sim, alone)", "flight", ("sim_cpu_percent",), 2),
+                ('flight_tick.cpu_percent (the same, state_intake = "tick")', "flight_tick", ("cpu_percent",), 2),
+                ("flight_tick.main_thread_percent", "flight_tick", ("cpu_percent_by_thread", "main"), 2)):
+            lines.append(f"| {label} | {_fmt(_med(agent, key, *path), nd)} |")
     # One agent's CPU at 50 Hz with 3 parents (the target): the scale runs' agents with 3 parents, by fleet size
     # (runs with one agent per process only: a process of several cannot be split).
     three = {k: [r["cpu_percent"]["agent_by_parents"]["3"] for r in rs

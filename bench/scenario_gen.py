@@ -17,7 +17,8 @@ def parents_of(i: int) -> list[int]:
 
 
 def scenario(n: int, rate_hz: float = 50.0, duration_s: float = 30.0, virtual: bool = False, fleet: str = "bench",
-             spacing_m: float = 1.5) -> dict:
+             spacing_m: float = 1.5, state_intake: str | None = None) -> dict:
+    """state_intake: the scenario's `[comms] state_intake` ("arrival" / "tick"); None leaves the default."""
     cols = max(1, math.ceil(math.sqrt(n)))
     vehicles, edges = [], []
     for i in range(1, n + 1):
@@ -30,13 +31,16 @@ def scenario(n: int, rate_hz: float = 50.0, duration_s: float = 30.0, virtual: b
         vehicles.append(v)
         if i > 1:
             edges += [{"from": p, "to": i} for p in parents_of(i)]
-    return {
+    out = {
         "name": f"bench-{n}", "fleet": fleet, "duration": duration_s, "takeoff_altitude": 1.0,
         "control": {"k": 1.0, "gamma": 1.5, "zeta": 0.1, "rate_hz": rate_hz},
         "leader": {"kp": 4.0, "kv": 4.0, "ki": 0.2},
         "formation": {"centre": {"type": "static", "position": [0.0, 0.0, 0.0]}},
         "vehicles": vehicles, "edges": edges,
     }
+    if state_intake is not None:
+        out["comms"] = {"state_intake": state_intake}
+    return out
 
 
 def write(path, n: int, **kw) -> None:

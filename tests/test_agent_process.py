@@ -223,11 +223,16 @@ def test_one_process_of_two_agents_hands_both_over_and_exits_within_2s(fleet, sp
             th.join(timeout=2)
 
 
-@pytest.mark.parametrize("grouped", [False, True], ids=["an agent per process", "three agents in one process"])
-def test_fleet_with_real_formation_sim(fleet, spawn, grouped):
+@pytest.mark.parametrize("grouped,intake", [(False, "arrival"), (True, "arrival"), (False, "tick")],
+                         ids=["an agent per process", "three agents in one process", "states taken at the tick"])
+def test_fleet_with_real_formation_sim(fleet, spawn, grouped, intake):
     """Virtual leader + two followers (agents) + two formation-sim processes, all over UDP and Zenoh. Grouped, each
-    child ticks after its parent in the process's round and uses the state that parent published in that round."""
+    child ticks after its parent in the process's round and uses the state that parent published in that round.
+    With `[comms] state_intake = "tick"` the control loops take their parents' states from Zenoh themselves."""
     name, path = fleet
+    if intake != "arrival":
+        with open(path, "a") as f:
+            f.write(f'[comms]\nstate_intake = "{intake}"\n')
     epoch, speed = time.time(), 1.0
     clock_args = ["--speed", str(speed), "--epoch", repr(epoch)]
     probe = {"env": dict(os.environ, FORMATION_PROBE="1")}  # e2e latency histograms in the statuses
@@ -259,7 +264,8 @@ def test_fleet_with_real_formation_sim(fleet, spawn, grouped):
         for i in (2, 3):
             c = st[i]["comms"]
             assert c["parents"] == {"ok": 1, "stale": 0, "lost": 0} and c["rejected"] == {}
-            assert c["state_age_ms"]["p50"] < 10.0, c
+            # Taken at the tick, a state's age includes its wait for the tick: at most a period (20 ms) more.
+            assert c["state_age_ms"]["p50"] < (10.0 if intake == "arrival" else 25.0), c
             assert st[i]["mode"] == "OFFBOARD" and st[i]["armed"] and st[i]["failsafe"] is None
             assert 45.0 < st[i]["loop"]["rate_hz"] < 55.0, st[i]["loop"]
         e2e_p50_ms = {i: hist_stats_ms(st[i]["probe"]["e2e"])["p50"] for i in (2, 3)}

@@ -5,6 +5,7 @@ the lastcmd queryable used by late joiners."""
 from __future__ import annotations
 
 import json
+import threading
 import time
 import uuid
 
@@ -145,3 +146,42 @@ def test_zenoh_config_defaults_are_loopback(tmp_path):
     f.write_text('{ mode: "client", connect: { endpoints: ["tcp/127.0.0.1:7999"] } }')
     c2 = zenoh_config(Network(), str(f))
     assert json.loads(c2.get_json("mode")) == "client"
+
+
+@pytest.mark.parametrize("intake", ["arrival", "tick"])
+def test_state_intake_decides_who_takes_the_states_and_when_they_are_stamped(fleet_name, intake):
+    """"arrival": a pump thread per parent stamps each state as it comes; "tick": no thread, the rings are emptied
+    by drain_states and every sample is stamped with the drain's time. The bytes are the same either way."""
+    clock = ManualClock(100.0)
+    with zenoh.open(cfg()) as s_child, zenoh.open(cfg()) as s_parent:
+        before = set(threading.enumerate())
+        child = ZenohBus(s_child, fleet_name, 3, [1, 2], clock, state_intake=intake)
+        pumps = sorted(t.name for t in set(threading.enumerate()) - before if t.name.startswith("state-"))
+        try:
+            pubs = {p: s_parent.declare_publisher(state_key(fleet_name, p)) for p in (1, 2)}
+            assert wait(lambda: all(pub.matching_status.matching for pub in pubs.values()))
+            sent = {p: wire.StateEncoder(p).encode(100.0, (float(p), 0.0, 1.0), (0.0, 0.0, 0.0)) for p in (1, 2)}
+            for p, pub in pubs.items():
+                pub.put(sent[p])
+            if intake == "arrival":
+                assert pumps == ["state-1", "state-2"]
+                assert wait(lambda: len(child._states) == 2)  # taken as they came, before any tick
+                clock.advance(0.015)  # a tick later
+                got = child.drain_states()
+                assert sorted(t for _, t, _ in got) == [100.0, 100.0]  # stamped when they came, not at the drain
+            else:
+                assert pumps == []
+                assert child._states == []  # nothing leaves the rings before the control loop asks
+                clock.advance(0.015)
+                got = []
+                assert wait(lambda: got.extend(child.drain_states()) or len(got) == 2)
+                assert [t for _, t, _ in got] == [100.015, 100.015]  # the drain's time
+            assert sorted((p, data) for p, _, data in got) == sorted(sent.items())
+            assert child.drain_states() == []
+        finally:
+            child.close()
+
+
+def test_state_intake_is_checked():
+    with pytest.raises(ValueError, match="state_intake must be one of arrival, tick"):
+        ZenohBus(None, "f", 1, [], ManualClock(0.0), state_intake="poll")

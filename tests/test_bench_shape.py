@@ -40,14 +40,20 @@ def test_agent_shape():
     assert all(isinstance(v, float) and v > 0 for v in r["tick_cpu_us"].values())
     assert set(r["host_us"]) == {"syscall", "udp_send_recv", "thread_wake"}
     assert all(isinstance(v, float) and v > 0 for v in r["host_us"].values())
-    # one agent flew in formation on its three parents' states, and its threads' CPU adds up
-    f = r["flight"]
-    assert set(f) == {"seconds", "parents", "rate_hz", "cpu_percent", "cpu_percent_by_thread", "rss_mb",
-                      "sim_cpu_percent"}
-    assert f["sim_cpu_percent"] > 0  # the sim ran 1 kHz physics meanwhile
-    assert f["parents"] == 3 and f["seconds"] >= 1.0 and 45.0 < f["rate_hz"] < 55.0 and 0 < f["rss_mb"] < 200
-    assert f["cpu_percent_by_thread"]["main"] > 0
-    assert abs(sum(f["cpu_percent_by_thread"].values()) - f["cpu_percent"]) < 0.1
+    # one agent flew in formation on its three parents' states, and its threads' CPU adds up; twice: its states
+    # taken by a pump thread per parent (the default), then by the control loop at its tick
+    for key in ("flight", "flight_tick"):
+        f = r[key]
+        assert set(f) == {"seconds", "parents", "rate_hz", "cpu_percent", "cpu_percent_by_thread", "rss_mb",
+                          "sim_cpu_percent"}, key
+        assert f["sim_cpu_percent"] > 0  # the sim ran 1 kHz physics meanwhile
+        assert f["parents"] == 3 and f["seconds"] >= 1.0 and 45.0 < f["rate_hz"] < 55.0 and 0 < f["rss_mb"] < 200
+        assert f["cpu_percent_by_thread"]["main"] > 0
+        assert abs(sum(f["cpu_percent_by_thread"].values()) - f["cpu_percent"]) < 0.1
+    # Python's threads other than the main one (the OS names them all "python"): the pumps work for every sample
+    # (150 a second), and with the states taken at the tick no Python thread but the main one has work.
+    assert r["flight"]["cpu_percent_by_thread"]["python"] > 0.05
+    assert r["flight_tick"]["cpu_percent_by_thread"].get("python", 0.0) < 0.05
     # the tick's sections, in the lockstep fleet (memory transports) and in the real process (UDP, Zenoh)
     for where, transport, other in (("lockstep", "memory", "UDP"), ("real_time", "UDP", "memory")):
         sec = r["tick_sections"][where]

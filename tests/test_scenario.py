@@ -71,6 +71,7 @@ def test_overrides():
      "both a virtual leader and a leader"),
     (lambda t: t + "[[vehicles]]\nid = 3\n", "follower 3 has no parent"),
     (lambda t: t.replace('role = "virtual"', 'role = "captain"'), "vehicles[0].role: must be one of"),
+    (lambda t: t + '[comms]\nstate_intake = "poll"\n', "comms.state_intake: must be one of"),
     (lambda t: t.replace("from = 1", "from = 2"), "edges[0].to: self-loop on vehicle 2"),
     (lambda t: t + "[[edges]]\nfrom = 2\nto = 1\n", "the virtual 1 takes no input"),
     (lambda t: t.replace("duration = 10.0", 'duration = "long"'), "duration: expected a number"),
@@ -99,6 +100,8 @@ def test_parse_minimal_defaults():
     s = parse_scenario(BASE)
     assert s.fleet == "demo" and s.takeoff_altitude == 1.0 and s.control.rate_hz == 50.0
     assert s.stale_after_s == pytest.approx(0.06) and s.comms.lost_after == 0.5 and s.comms.lost_action == "hold"
+    assert s.comms.state_intake == "arrival"
+    assert parse_scenario(BASE + '[comms]\nstate_intake = "tick"\n').comms.state_intake == "tick"
     assert s.network.listen == ("tcp/127.0.0.1:0",) and s.network.multicast_interface == "lo"
 
 

@@ -40,7 +40,13 @@ WARMUP_S = 3.0
 
 
 def thread_cpu_ns(pid: int) -> dict[int, tuple[str, int]]:
-    """tid -> (thread name, CPU ns so far) of every thread of pid; the main thread is named "main"."""
+    """tid -> (thread name, CPU ns so far) of every thread of pid. The main thread is named "main", and the other
+    threads that Python started "python": on Linux they keep the process's name (python, python3, python3.11:
+    whatever the interpreter was started as), where Zenoh's are named by their runtime (rx-0, net-0, ...)."""
+    try:
+        proc_name = Path(f"/proc/{pid}/comm").read_text().strip()
+    except OSError:
+        return {}
     out = {}
     for task in Path(f"/proc/{pid}/task").iterdir():
         try:
@@ -48,7 +54,7 @@ def thread_cpu_ns(pid: int) -> dict[int, tuple[str, int]]:
             name = "main" if int(task.name) == pid else (task / "comm").read_text().strip()
         except (OSError, ValueError, IndexError):
             continue  # a thread that ended meanwhile
-        out[int(task.name)] = (name, ns)
+        out[int(task.name)] = ("python" if name == proc_name else name, ns)
     return out
 
 

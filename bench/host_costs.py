@@ -8,7 +8,7 @@ be read against another's (a companion computer, a quicker VM):
 - "thread_wake": one hand-over between two Python threads (half a `threading.Event` ping-pong round trip): what a
   parent's state costs to reach the agent's pump thread, and that thread the GIL, before any of its code runs.
 On the development VM (a nested paravirtualised guest) the last is 25 us warm: a 3-parent agent pays it three
-times per tick, and its Zenoh threads more (docs/PERFORMANCE.md, "What the tenth pass measured").
+times per tick, and its Zenoh threads more (docs/PERFORMANCE-HISTORY.md, "What the tenth pass measured").
 """
 
 from __future__ import annotations

@@ -241,7 +241,7 @@ class MultiProcessFleet:
         else:
             argv = [py, "-m", "launcher.cli", "router", "--listen", router_endpoint(self.opts)]
         # Every sample of the fleet passes through it: on one machine with 2N vehicle processes it must not wait
-        # behind them (docs/PERFORMANCE.md, fifth pass: 32 vehicles' state age p99 went from seconds to ~50 ms).
+        # behind them (docs/PERFORMANCE-HISTORY.md, fifth pass: 32 vehicles' state age p99 went from seconds to ~50 ms).
         child = self.sup.spawn("router", argv, env, nice=ROUTER_NICE)
         self.children_by_role["router"].append(child)
         deadline = time.monotonic() + 10.0

@@ -332,7 +332,7 @@ def test_a_starved_sim_fails_safe_when_its_client_stopped_during_the_stall(rig):
     (our agent stops streaming once its telemetry is 0.2 s old). Catching physics up, the sim must fail safe into
     Hold rather than fly the backlog's newest setpoint open loop through the whole catch-up.
 
-    The sim stamps a setpoint with its physics time when it reads it (docs/PERFORMANCE.md, fifth pass). Stamped
+    The sim stamps a setpoint with its physics time when it reads it (docs/PERFORMANCE-HISTORY.md, fifth pass). Stamped
     with its read time instead (at the stall's end), the failsafe does not fire here, and in saturated
     32-vehicle launches 10-23 vehicles climbed 2-26 m above their slots (0 with physics time). The price: a
     client that kept streaming through the stall also trips the failsafe during the catch-up. Each setpoint

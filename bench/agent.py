@@ -33,7 +33,9 @@ scenario loaded, Zenoh open). Median of --startup-runs runs.
 Flight (`flight`, `--flight-seconds S`, 0 to skip): one real agent with three parents in formation flight against a
 real sim, alone on the machine; its whole process's CPU, by thread, RSS and loop rate (bench/agent_flight.py).
 `flight_tick`: the same flight right after it, with `[comms] state_intake = "tick"` (the control loop takes the
-parents' states from Zenoh at its tick: no pump thread per parent, agent/bus.py).
+parents' states from Zenoh at its tick: no pump thread per parent, agent/bus.py). `flight_onboard`: then as the
+onboard service runs it, "tick" and the environment of deploy/formation-agent@.service (ZENOH_RUNTIME: Zenoh's
+runtimes on one thread).
 """
 
 from __future__ import annotations
@@ -56,7 +58,7 @@ from agent import wire
 from agent.controller import VehicleController
 from agent.formation import FormationPlan
 from agent.scenario import load_scenario
-from bench.agent_flight import flight
+from bench.agent_flight import flight, unit_environment
 from bench.host_costs import host_costs, median_us
 from bench.scenario_gen import write
 from launcher.argtypes import at_least
@@ -345,10 +347,14 @@ def _measure(a) -> dict:
         res["host_us"] = host_costs(LOOP_SCALE, REPS)
         runs = [startup(path, fleet) for _ in range(a.startup_runs)]
         if a.flight_seconds > 0:
-            for key, intake in (("flight", "arrival"), ("flight_tick", "tick")):
-                flight_path = Path(d) / f"flight8-{intake}.toml"
+            runtime = unit_environment("ZENOH_RUNTIME")
+            onboard = None if runtime is None else ["env", f"ZENOH_RUNTIME={runtime}", sys.executable, "-m",
+                                                    "agent.main"]
+            for key, intake, argv in (("flight", "arrival", None), ("flight_tick", "tick", None),
+                                      ("flight_onboard", "tick", onboard)):
+                flight_path = Path(d) / f"{key}8.toml"
                 write(flight_path, 8, rate_hz=50.0, duration_s=600.0, fleet=fleet, state_intake=intake)
-                res[key] = flight(flight_path, 1.0 if a.quick else a.flight_seconds)
+                res[key] = flight(flight_path, 1.0 if a.quick else a.flight_seconds, argv)
         if a.sections:
             res["tick_sections"] = tick_sections(tick_path, Path(d), 1.0 if a.quick else max(a.flight_seconds, 5.0))
     res["startup_to_first_setpoint_s"] = round(statistics.median(r["to_first_setpoint_s"] for r in runs), 3)

@@ -37,6 +37,22 @@ from sim.ports import free_udp_port
 
 VID = 8
 WARMUP_S = 3.0
+AGENT_UNIT = Path(__file__).resolve().parents[1] / "deploy" / "formation-agent@.service"
+
+
+def unit_environment(name: str, unit: Path = AGENT_UNIT) -> str | None:
+    """The value that the systemd unit's `Environment=` lines give variable `name` (the last one wins, as in
+    systemd), or None: what the agent runs with onboard, for a benchmark to run it the same way."""
+    value = None
+    for line in unit.read_text().splitlines():
+        if line.startswith("Environment="):
+            assignment = line.removeprefix("Environment=").strip()
+            if assignment.startswith('"') and assignment.endswith('"'):
+                assignment = assignment[1:-1]
+            key, sep, val = assignment.partition("=")
+            if sep and key == name:
+                value = val
+    return value
 
 
 def thread_cpu_ns(pid: int) -> dict[int, tuple[str, int]]:

@@ -214,7 +214,9 @@ def report(path: Path, figure: Path | None) -> str:
                 ("flight.rss_mb", "flight", ("rss_mb",), 1),
                 ("flight.sim_cpu_percent (its sim, alone)", "flight", ("sim_cpu_percent",), 2),
                 ('flight_tick.cpu_percent (the same, state_intake = "tick")', "flight_tick", ("cpu_percent",), 2),
-                ("flight_tick.main_thread_percent", "flight_tick", ("cpu_percent_by_thread", "main"), 2)):
+                ("flight_tick.main_thread_percent", "flight_tick", ("cpu_percent_by_thread", "main"), 2),
+                ("flight_onboard.cpu_percent (the same, and the systemd unit's ZENOH_RUNTIME)", "flight_onboard",
+                 ("cpu_percent",), 2)):
             lines.append(f"| {label} | {_fmt(_med(agent, key, *path), nd)} |")
     # One agent's CPU at 50 Hz with 3 parents (the target): the scale runs' agents with 3 parents, by fleet size
     # (runs with one agent per process only: a process of several cannot be split).

@@ -5,12 +5,14 @@ from __future__ import annotations
 
 import json
 import os
+import re
 import signal
 import subprocess
 import sys
 import threading
 import time
 import uuid
+from pathlib import Path
 
 import pytest
 import zenoh
@@ -19,6 +21,7 @@ from agent import wire
 from agent.clock import RunClock
 from agent.command import send_command
 from agent.mavlink_transport import open_transport
+from bench.agent_flight import unit_environment
 from bench.scale import hist_stats_ms
 from sim.ports import free_udp_port
 from tests.test_agent_fakepx4 import FakePX4
@@ -183,6 +186,41 @@ def test_signal_hands_over_and_exits_within_2s(fleet, spawn, sig, on_exit, mode)
             w.wait(lambda st: st[2]["phase"] in ("READY", "LANDING"), 1.0)
             # Its session closed: the liveliness token is gone.
             assert list(s.liveliness().get(f"formation/{name}/vehicle/2/alive", timeout=0.5)) == []
+    finally:
+        stop.set()
+        th.join(timeout=2)
+
+
+def _zenoh_runtimes(pid: int) -> set[str]:
+    """The Zenoh runtimes that have threads in process pid (Zenoh names its threads <runtime>-<n>: rx-0, net-1)."""
+    names = {(t / "comm").read_text().strip() for t in Path(f"/proc/{pid}/task").iterdir()}
+    return {n.split("-")[0] for n in names if re.fullmatch(r"(app|acc|tx|rx|net)-\d+", n)}
+
+
+@pytest.mark.parametrize("onboard", [False, True], ids=["Zenoh's default runtimes", "the onboard unit's"])
+def test_the_onboard_unit_runs_zenoh_on_one_thread(fleet, spawn, onboard):
+    """deploy/formation-agent@.service sets ZENOH_RUNTIME so that Zenoh's runtimes are one, "net" (a state received
+    wakes one Zenoh thread, not two); the agent under it links, reports and stops as under Zenoh's defaults."""
+    name, path = fleet
+    port = free_udp_port()
+    stop = threading.Event()
+    px, th = run_fake_px4(port, stop, sysid=2, start=(0.5, 0.0, 0.0))
+    env = {k: v for k, v in os.environ.items() if k != "ZENOH_RUNTIME"}
+    if onboard:
+        env["ZENOH_RUNTIME"] = unit_environment("ZENOH_RUNTIME")
+    try:
+        with zenoh.open(zcfg()) as s:
+            w = Watcher(s, name)
+            p = spawn(agent_cmd(path, 2, "--mavlink", f"udpin:127.0.0.1:{port}"), env=env)
+            w.wait(lambda st: st.get(2, {}).get("ready"), 10.0)  # linked to this session: its rx side is running
+            runtimes = _zenoh_runtimes(p.pid)
+            if onboard:
+                assert runtimes == {"net"}, runtimes
+            else:
+                assert {"rx", "net", "app"} <= runtimes, runtimes
+            p.send_signal(signal.SIGTERM)
+            p.wait(timeout=5)
+            assert p.returncode == 0, p.stderr.read().decode()
     finally:
         stop.set()
         th.join(timeout=2)

@@ -40,9 +40,10 @@ def test_agent_shape():
     assert all(isinstance(v, float) and v > 0 for v in r["tick_cpu_us"].values())
     assert set(r["host_us"]) == {"syscall", "udp_send_recv", "thread_wake"}
     assert all(isinstance(v, float) and v > 0 for v in r["host_us"].values())
-    # one agent flew in formation on its three parents' states, and its threads' CPU adds up; twice: its states
-    # taken by a pump thread per parent (the default), then by the control loop at its tick
-    for key in ("flight", "flight_tick"):
+    # one agent flew in formation on its three parents' states, and its threads' CPU adds up; three times: its
+    # states taken by a pump thread per parent (the default), by the control loop at its tick, and that with the
+    # onboard unit's environment
+    for key in ("flight", "flight_tick", "flight_onboard"):
         f = r[key]
         assert set(f) == {"seconds", "parents", "rate_hz", "cpu_percent", "cpu_percent_by_thread", "rss_mb",
                           "sim_cpu_percent"}, key
@@ -54,6 +55,9 @@ def test_agent_shape():
     # (150 a second), and with the states taken at the tick no Python thread but the main one has work.
     assert r["flight"]["cpu_percent_by_thread"]["python"] > 0.05
     assert r["flight_tick"]["cpu_percent_by_thread"].get("python", 0.0) < 0.05
+    # and as the onboard unit runs it: Zenoh's runtimes on one thread (net-0), no rx workers
+    onboard = r["flight_onboard"]["cpu_percent_by_thread"]
+    assert onboard["net-0"] > 0 and not any(k.startswith("rx-") for k in onboard), onboard
     # the tick's sections, in the lockstep fleet (memory transports) and in the real process (UDP, Zenoh)
     for where, transport, other in (("lockstep", "memory", "UDP"), ("real_time", "UDP", "memory")):
         sec = r["tick_sections"][where]

@@ -244,9 +244,10 @@ class ZenohBus:
         self._pumps: list[threading.Thread] = []
         self._rings: list[tuple[int, object]] = []  # state_intake "tick": (parent, its ring), emptied by drain_states
         for p in self.parents:
-            # A ring (the newest STATE_RING samples, in Rust) drained by a pump thread, not a callback: zenoh-python
-            # runs callbacks from an unbounded queue, and a consumer starved of CPU then reads samples seconds old
-            # (measured: 2.9 s after 4 s of a 1 kHz stream into a 4 ms consumer; 8-14 ms through a ring of 8).
+            # A ring (the newest STATE_RING samples, in Rust), drained by a pump thread or at the tick, not a callback:
+            # zenoh-python runs callbacks from an unbounded queue, and a consumer starved of CPU then reads samples
+            # seconds old (measured: 2.9 s after 4 s of a 1 kHz stream into a 4 ms consumer; 8-14 ms through a ring of
+            # 8).
             sub = session.declare_subscriber(state_key(fleet, p), zenoh.handlers.RingChannel(STATE_RING),
                                              allowed_origin=zenoh.Locality.REMOTE)
             self.subs.append(sub)

@@ -68,8 +68,13 @@ print(json.dumps(sent), flush=True)
 
 
 @pytest.mark.slow
-def test_hostile_publisher_on_a_parent_key(tmp_path):
-    with ProcFleet(fleet_text(), tmp_path, speed=SPEED) as fleet:
+@pytest.mark.parametrize("intake", ["arrival", "tick"])
+def test_hostile_publisher_on_a_parent_key(tmp_path, intake):
+    """The attack, with the states stamped on arrival by a pump thread per parent (the default) and taken by the
+    control loop at its tick (`[comms] state_intake = "tick"`: the flood's excess is dropped in Zenoh's ring of
+    4 per parent, before Python sees it)."""
+    text = fleet_text() + ("" if intake == "arrival" else '[comms]\nstate_intake = "tick"\n')
+    with ProcFleet(text, tmp_path, speed=SPEED) as fleet:
         fly_to_formation(fleet)
         st0, _ = fleet.snapshot()
         hostile = subprocess.Popen([sys.executable, "-c", HOSTILE, fleet.sc.fleet, "2", "2.0", "10000",

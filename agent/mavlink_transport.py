@@ -12,6 +12,7 @@ URLs (`--mavlink`, scenario `vehicles.mavlink`):
 
 from __future__ import annotations
 
+import select
 import socket
 from collections import deque
 
@@ -42,6 +43,11 @@ class UdpIn:
         self.sock.bind((host, port))
         self.sock.setblocking(False)
         self.peer: tuple | None = None
+        self._watch()
+
+    def _watch(self) -> None:
+        self._pending = select.poll()
+        self._pending.register(self.sock, select.POLLIN)
 
     @property
     def port(self) -> int:
@@ -55,13 +61,20 @@ class UdpIn:
                 pass
 
     def recv(self) -> list[bytes]:
+        # Asks poll(0) before each read rather than reading until BlockingIOError: the loop reads once a tick,
+        # after sleeping, and then the raise that ends a read loop costs ~15 us more than the poll, ~30-40 us with
+        # nothing waiting (bench/host_costs.py, `udp_read_*after_sleep_*`).
         out = []
+        pending = self._pending.poll
         while True:
+            events = pending(0)
+            if not events or not events[0][1] & select.POLLIN:  # nothing to read (or only an error, or closed)
+                return out
             try:
                 data, addr = self.sock.recvfrom(MAX_DATAGRAM)
             except (BlockingIOError, InterruptedError):
                 return out
-            except OSError:  # e.g. ECONNREFUSED reported on a UDP socket
+            except OSError:  # e.g. ECONNREFUSED reported on a UDP socket: consumed by this read, go on
                 continue
             self.peer = addr
             out.append(data)
@@ -76,6 +89,7 @@ class UdpOut(UdpIn):
         self.sock.setblocking(False)
         self.peer = (host, port)
         self._fixed = self.peer
+        self._watch()
 
     def recv(self) -> list[bytes]:
         out = super().recv()

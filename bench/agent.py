@@ -18,9 +18,10 @@ The code is the same in every case; the difference is what the core's caches and
 cost a real-time agent pays at every tick. Spinning tells the part lost to time passing (other work on the same
 physical core, such as a VM host's) from the part lost to sleeping.
 
-Host costs (`host_us`: "syscall", "udp_send_recv", "thread_wake"): what this machine charges for a trivial system
-call, a loopback datagram sent and read back, and a hand-over between two threads (bench/host_costs.py); with
-`tick_cpu_us`, what an agent's CPU on this machine is made of besides its Python.
+Host costs (`host_us`: "syscall", "udp_send_recv", "thread_wake", "udp_read_[nothing_]after_sleep_polled" /
+"_eagain"): what this machine charges for a trivial system call, a loopback datagram sent and read back, a
+hand-over between two threads, and the link's read after a tick's sleep, of one datagram or of none
+(bench/host_costs.py); with `tick_cpu_us`, what an agent's CPU on this machine is made of besides its Python.
 
 Start-up to first setpoint, defined as: a restarted agent of an airborne vehicle. A real `formation-sim`
 process (1 kHz physics, real time) is armed, taken off and left hovering in Hold by this benchmark; the fleet

@@ -5,6 +5,7 @@ Duck type: `send(data: bytes) -> None`, `recv() -> list[bytes]` (non-blocking, a
 
 from __future__ import annotations
 
+import select
 import socket
 from collections import deque
 
@@ -29,6 +30,8 @@ class UdpTransport:
         self.sock.setblocking(False)
         self.remote = remote
         self.send_errors = 0
+        self._pending = select.poll()
+        self._pending.register(self.sock, select.POLLIN)
 
     def fileno(self) -> int:
         return self.sock.fileno()
@@ -41,8 +44,15 @@ class UdpTransport:
             self.send_errors += 1
 
     def recv(self) -> list[bytes]:
+        # poll(0) before each read, not a read until BlockingIOError: the loop reads at every outer tick (100 Hz),
+        # often with nothing waiting, and after a sleep the raise costs ~30-40 us more than the poll then
+        # (bench/host_costs.py, `udp_read_nothing_after_sleep_*`).
         out = []
+        pending = self._pending.poll
         while True:
+            events = pending(0)
+            if not events or not events[0][1] & select.POLLIN:  # nothing to read (or only an error, or closed)
+                return out
             try:
                 data, _ = self.sock.recvfrom(65535)
             except (BlockingIOError, InterruptedError):

@@ -38,7 +38,9 @@ def test_agent_shape():
         assert isinstance(r[k], float) and r[k] > 0, k
     assert set(r["tick_cpu_us"]) == {"back_to_back", "after_1ms", "after_10ms", "after_10ms_spinning"}
     assert all(isinstance(v, float) and v > 0 for v in r["tick_cpu_us"].values())
-    assert set(r["host_us"]) == {"syscall", "udp_send_recv", "thread_wake"}
+    assert set(r["host_us"]) == {"syscall", "udp_send_recv", "thread_wake", "udp_read_after_sleep_polled",
+                                 "udp_read_after_sleep_eagain", "udp_read_nothing_after_sleep_polled",
+                                 "udp_read_nothing_after_sleep_eagain"}
     assert all(isinstance(v, float) and v > 0 for v in r["host_us"].values())
     # one agent flew in formation on its three parents' states, and its threads' CPU adds up; three times: its
     # states taken by a pump thread per parent (the default), by the control loop at its tick, and that with the

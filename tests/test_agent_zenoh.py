@@ -5,6 +5,7 @@ the lastcmd queryable used by late joiners."""
 from __future__ import annotations
 
 import json
+import sys
 import threading
 import time
 import uuid
@@ -185,3 +186,35 @@ def test_state_intake_decides_who_takes_the_states_and_when_they_are_stamped(fle
 def test_state_intake_is_checked():
     with pytest.raises(ValueError, match="state_intake must be one of arrival, tick"):
         ZenohBus(None, "f", 1, [], ManualClock(0.0), state_intake="poll")
+
+
+def test_a_drain_loses_nothing_that_a_zenoh_thread_appends_meanwhile():
+    """The bus's inboxes are filled by Zenoh's threads and emptied by the control loop, their only consumer:
+    drained while another thread appends, every item comes out once, in order."""
+    from collections import deque
+
+    from agent.bus import _drain
+
+    q: deque = deque()
+    n = 200_000
+    started = threading.Event()
+
+    def producer() -> None:
+        started.set()
+        for i in range(n):
+            q.append(i)
+
+    t = threading.Thread(target=producer)
+    switch = sys.getswitchinterval()
+    sys.setswitchinterval(1e-6)  # hand the GIL over as often as it goes: a racy drain would lose items
+    try:
+        t.start()
+        started.wait()
+        got = []
+        while t.is_alive() or q:
+            got += _drain(q)
+        t.join()
+    finally:
+        sys.setswitchinterval(switch)
+    assert got == list(range(n))
+    assert _drain(q) == []

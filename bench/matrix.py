@@ -205,7 +205,8 @@ def report(path: Path, figure: Path | None) -> str:
             lines.append(f"| {k} | {_fmt(_med(agent, k), 2)} |")
         for gap in ("back_to_back", "after_1ms", "after_10ms", "after_10ms_spinning"):
             lines.append(f"| tick_cpu_us.{gap} | {_fmt(_med(agent, 'tick_cpu_us', gap), 1)} |")
-        for cost in ("syscall", "udp_send_recv", "thread_wake"):  # the host's prices (bench/host_costs.py)
+        # The host's prices (bench/host_costs.py), every one the runs have (older rows have the first three).
+        for cost in dict.fromkeys(c for r in agent for c in r.get("host_us", {})):
             lines.append(f"| host_us.{cost} | {_fmt(_med(agent, 'host_us', cost), 2)} |")
         # One agent alone, 3 parents at 50 Hz (bench/agent_flight.py): the onboard figure of the target.
         for label, key, path, nd in (
@@ -216,7 +217,8 @@ def report(path: Path, figure: Path | None) -> str:
                 ('flight_tick.cpu_percent (the same, state_intake = "tick")', "flight_tick", ("cpu_percent",), 2),
                 ("flight_tick.main_thread_percent", "flight_tick", ("cpu_percent_by_thread", "main"), 2),
                 ("flight_onboard.cpu_percent (the same, and the systemd unit's ZENOH_RUNTIME)", "flight_onboard",
-                 ("cpu_percent",), 2)):
+                 ("cpu_percent",), 2),
+                ("flight_onboard.main_thread_percent", "flight_onboard", ("cpu_percent_by_thread", "main"), 2)):
             lines.append(f"| {label} | {_fmt(_med(agent, key, *path), nd)} |")
     # One agent's CPU at 50 Hz with 3 parents (the target): the scale runs' agents with 3 parents, by fleet size
     # (runs with one agent per process only: a process of several cannot be split).

@@ -124,7 +124,10 @@ def parse_local_target(frame: int, type_mask: int, pos, vel, acc, yaw, yaw_rate)
     p = _group(type_mask, POS_IGNORE, pos, POSITION_MAX_M, "position")
     v = _group(type_mask, VEL_IGNORE, vel, VELOCITY_MAX_M_S, "velocity")
     a = _group(type_mask, ACC_IGNORE, acc, ACCEL_MAX_M_S2, "acceleration")
-    if all(x != x for x in p + v + a):
+    for x in p + v + a:  # a loop, not all(...): a generator closed early costs a GeneratorExit per setpoint
+        if x == x:  # one component set (not NaN) is enough
+            break
+    else:
         raise SetpointRejected("type_mask ignores position, velocity and acceleration")
     y = NAN
     if not type_mask & YAW_IGNORE:

@@ -80,6 +80,7 @@ class UdpIn:
             out.append(data)
 
     def close(self) -> None:
+        self._pending = select.poll()  # watches nothing: a read after close is [], even once the fd number is reused
         self.sock.close()
 
 

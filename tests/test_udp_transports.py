@@ -1,12 +1,14 @@
 """The UDP transports of both ends of the MAVLink seam (the agent's udpin / udpout, the sim's): `recv` returns
 every datagram waiting, in order, and [] when none is. They ask poll(0) before each read instead of reading until
 BlockingIOError (after a tick's sleep the raise costs more than the poll: bench/host_costs.py). An ICMP
-port-unreachable on the socket is neither returned nor a reason to spin; a closed transport returns []."""
+port-unreachable on the socket is neither returned nor a reason to spin; a closed transport returns [], also once
+its fd number belongs to another socket."""
 
 from __future__ import annotations
 
 import select
 import socket
+import threading
 
 import pytest
 
@@ -14,6 +16,16 @@ from agent.mavlink_transport import UdpIn, open_transport
 from sim.transport import UdpTransport
 
 IP_RECVERR = getattr(socket, "IP_RECVERR", 11)  # Linux's value (<linux/in.h>); Python 3.11 does not name it
+
+
+def _returns_within(fn, timeout_s: float):
+    """fn() run in a daemon thread: its result, or a failure (not a hung test) if it has not returned in time."""
+    out = []
+    t = threading.Thread(target=lambda: out.append(fn()), daemon=True)
+    t.start()
+    t.join(timeout_s)
+    assert out, f"{fn} did not return within {timeout_s} s"
+    return out[0]
 
 
 def _dead_port() -> tuple[str, int]:
@@ -64,3 +76,13 @@ def test_a_read_takes_every_pending_datagram_in_order_and_an_icmp_error_costs_no
         peer.close()
         t.close()
     assert t.recv() == []
+    # The closed socket's fd number goes to the next socket opened: its datagrams are not the closed transport's.
+    reuse, sender = socket.socket(socket.AF_INET, socket.SOCK_DGRAM), socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    try:
+        reuse.bind(("127.0.0.1", 0))
+        sender.sendto(b"for the new socket", reuse.getsockname())
+        assert _returns_within(t.recv, 2.0) == []  # a read that polled the reused fd would spin on EBADF
+        assert reuse.recv(64) == b"for the new socket"
+    finally:
+        reuse.close()
+        sender.close()

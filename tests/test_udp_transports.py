@@ -13,6 +13,7 @@ import threading
 import pytest
 
 from agent.mavlink_transport import UdpIn, open_transport
+from sim.ports import free_udp_port
 from sim.transport import UdpTransport
 
 IP_RECVERR = getattr(socket, "IP_RECVERR", 11)  # Linux's value (<linux/in.h>); Python 3.11 does not name it
@@ -26,14 +27,6 @@ def _returns_within(fn, timeout_s: float):
     t.join(timeout_s)
     assert out, f"{fn} did not return within {timeout_s} s"
     return out[0]
-
-
-def _dead_port() -> tuple[str, int]:
-    s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
-    s.bind(("127.0.0.1", 0))
-    addr = s.getsockname()
-    s.close()
-    return addr
 
 
 def _agent_udpin(dead):
@@ -52,7 +45,7 @@ def _sim(dead):
 
 @pytest.mark.parametrize("make", [_agent_udpin, _agent_udpout, _sim], ids=["agent udpin", "agent udpout", "sim"])
 def test_a_read_takes_every_pending_datagram_in_order_and_an_icmp_error_costs_nothing(make):
-    dead = _dead_port()
+    dead = ("127.0.0.1", free_udp_port())  # nobody listens there: below the ephemeral range, it stays free
     t = make(dead)
     peer = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
     here = t.sock.getsockname()

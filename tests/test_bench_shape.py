@@ -71,6 +71,27 @@ def test_agent_shape():
         assert sum(us[k] for k in top) <= us["tick"] * 1.01, where  # sections inside the tick, not beside it
 
 
+def test_host_floor_shape():
+    r = _run("bench.host_floor", "--rounds", "1", "--cycles", "25")
+    assert (r["rounds"], r["cycles"], r["period_ms"]) == (1, 25, 20.0)
+    for lang in ("c", "python"):
+        sleep, io = r[lang]["sleep"], r[lang]["sleep_io"]
+        for arm in (sleep, io):
+            assert arm["us_per_cycle"] > 0 and arm["runs_us"] == [arm["us_per_cycle"]], lang
+            assert arm["percent_at_50hz"] == pytest.approx(arm["us_per_cycle"] / 200, abs=0.006), lang
+        # the sleep arms did no I/O; the I/O arms read the feeder's one datagram per 20 ms and sent one setpoint
+        # per cycle, so they measured what they claim to
+        assert (sleep["reads_per_cycle"], sleep["sends_per_cycle"]) == (0.0, 0.0), lang
+        assert io["sends_per_cycle"] == 1.0 and 0.7 <= io["reads_per_cycle"] <= 1.3, (lang, io)
+
+
+def test_host_floor_without_a_compiler_says_so_in_one_line():
+    out = subprocess.run([sys.executable, "-m", "bench.host_floor", "--rounds", "1", "--cycles", "2"], cwd=ROOT,
+                         capture_output=True, text=True, timeout=60, env={"PATH": "/nonexistent"})
+    assert out.returncode == 2 and out.stdout == ""
+    assert out.stderr.strip() == "bench.host_floor: no C compiler (cc or gcc) on PATH"
+
+
 @pytest.mark.parametrize("n,topology,sims_per_process,agents_per_process,pin",
                          [(2, "mesh", 1, 1, False), (2, "router", 2, 2, True)])
 def test_scale_shape(n, topology, sims_per_process, agents_per_process, pin):

@@ -1,0 +1,212 @@
+"""The floor that this host puts under a 50 Hz control loop: the same wake-up and I/O in C and in Python.
+
+    python -m bench.host_floor [--rounds R] [--cycles N] [--json]
+
+Each cycle sleeps 20 ms (a 50 Hz tick's gap), then does what the agent's main thread asks the kernel for at a
+tick: poll(0) and recvfrom until the MAVLink socket is empty (a 100-byte datagram arrives every 20 ms from a
+feeder thread of this process, as the sim's telemetry does), then one sendto of a 60-byte setpoint. Four arms, each
+its own process, alternated R times: C and Python, each "sleep" (the wake-up only) and "sleep_io" (the wake-up
+and that I/O). Each process reports the median of its N cycles' thread CPU (`CLOCK_THREAD_CPUTIME_ID`, the sleep
+included), and how many datagrams it read and sent, so that an I/O arm is seen to have done its I/O.
+
+What it is for: a Python agent's tick costs several times its lockstep time in real time on this VM, and the
+thirteenth pass could not find a way of waiting that kept it warm. The C arms are what no agent on this host can
+go under: the price of waking and of the kernel's part of the I/O. The difference between the two languages' I/O
+arms is the interpreter's share of that I/O. The rest of a real agent's CPU is its tick's own work
+(docs/PERFORMANCE.md, "What the fourteenth pass measured"). It needs a C compiler (`cc`); without one it exits 2.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import shutil
+import socket
+import statistics
+import subprocess
+import sys
+import tempfile
+import threading
+import time
+from pathlib import Path
+
+from launcher.argtypes import at_least
+from sim.ports import free_udp_port
+
+PERIOD_S = 0.02
+TELEMETRY_BYTES = 100
+SETPOINT_BYTES = 60
+
+# argv: cycles in_port out_port io. Prints "median_us reads sends".
+C_SOURCE = r"""
+#include <arpa/inet.h>
+#include <poll.h>
+#include <stdio.h>
+#include <stdlib.h>
+#include <string.h>
+#include <sys/socket.h>
+#include <time.h>
+static double cpu_us(void) { struct timespec t; clock_gettime(CLOCK_THREAD_CPUTIME_ID, &t);
+                             return t.tv_sec * 1e6 + t.tv_nsec / 1e3; }
+static int by_value(const void *a, const void *b) { double x = *(const double *)a, y = *(const double *)b;
+                                                    return (x > y) - (x < y); }
+int main(int argc, char **argv) {
+    if (argc != 5) return 2;
+    int n = atoi(argv[1]), io = atoi(argv[4]);
+    int s = socket(AF_INET, SOCK_DGRAM, 0);
+    struct sockaddr_in in = {0};
+    in.sin_family = AF_INET; in.sin_port = htons(atoi(argv[2])); in.sin_addr.s_addr = htonl(INADDR_LOOPBACK);
+    if (bind(s, (struct sockaddr *)&in, sizeof in)) { perror("bind"); return 1; }
+    struct sockaddr_in out = in; out.sin_port = htons(atoi(argv[3]));
+    double *us = malloc(n * sizeof(double));
+    char buf[65536], setpoint[SETPOINT_BYTES]; memset(setpoint, 1, sizeof setpoint);
+    struct pollfd p = {s, POLLIN, 0};
+    struct timespec gap = {0, (long)(PERIOD_S * 1e9)};
+    long reads = 0, sends = 0;
+    for (int i = 0; i < n; i++) {
+        double t0 = cpu_us();
+        clock_nanosleep(CLOCK_MONOTONIC, 0, &gap, NULL);
+        if (io) {
+            while (poll(&p, 1, 0) == 1 && (p.revents & POLLIN))
+                if (recvfrom(s, buf, sizeof buf, 0, NULL, NULL) >= 0) reads++;
+            if (sendto(s, setpoint, sizeof setpoint, 0, (struct sockaddr *)&out, sizeof out) > 0) sends++;
+        }
+        us[i] = cpu_us() - t0;
+    }
+    qsort(us, n, sizeof(double), by_value);
+    printf("%.1f %ld %ld\n", us[n / 2], reads, sends);
+    return 0;
+}
+"""
+
+# The same loop in a bare interpreter, with the agent's read (agent/mavlink_transport.py UdpIn.recv: poll(0)
+# before each recvfrom) and time.sleep, the cheapest wait the thirteenth pass measured.
+PY_SOURCE = r"""
+import select, socket, statistics, sys, time
+n, in_port, out_port, io = map(int, sys.argv[1:5])
+s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+s.bind(("127.0.0.1", in_port))
+s.setblocking(False)
+pending = select.poll()
+pending.register(s, select.POLLIN)
+out, setpoint, cpu_ns = ("127.0.0.1", out_port), bytes(SETPOINT_BYTES), time.thread_time_ns
+us, reads, sends = [], 0, 0
+for _ in range(n):
+    t0 = cpu_ns()
+    time.sleep(PERIOD_S)
+    if io:
+        while True:
+            events = pending.poll(0)
+            if not events or not events[0][1] & select.POLLIN:
+                break
+            s.recvfrom(65535)
+            reads += 1
+        sends += s.sendto(setpoint, out) > 0
+    us.append((cpu_ns() - t0) / 1e3)
+print(round(statistics.median(us), 1), reads, sends)
+"""
+
+
+def build_c(workdir: Path) -> Path:
+    """Compile the C arm into workdir; OSError when there is no C compiler or it fails."""
+    cc = shutil.which("cc") or shutil.which("gcc")
+    if cc is None:
+        raise OSError("no C compiler (cc or gcc) on PATH")
+    src, exe = workdir / "host_floor.c", workdir / "host_floor"
+    src.write_text(C_SOURCE.replace("SETPOINT_BYTES", str(SETPOINT_BYTES)).replace("PERIOD_S", repr(PERIOD_S)))
+    r = subprocess.run([cc, "-O2", "-o", str(exe), str(src)], capture_output=True, text=True)
+    if r.returncode != 0:
+        raise OSError(f"{cc} failed: {r.stderr.strip().splitlines()[-1] if r.stderr.strip() else r.returncode}")
+    return exe
+
+
+def _feed(port: int, stop: threading.Event) -> None:
+    """The sim's telemetry: one datagram every PERIOD_S, on absolute deadlines."""
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
+        data, t = bytes(TELEMETRY_BYTES), time.monotonic()
+        while not stop.is_set():
+            s.sendto(data, ("127.0.0.1", port))
+            t += PERIOD_S
+            time.sleep(max(0.0, t - time.monotonic()))
+
+
+def _sink(port: int, stop: threading.Event, ready: threading.Event) -> None:
+    """The autopilot's end: reads the setpoints, so that the arm's socket never meets a full buffer."""
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
+        s.bind(("127.0.0.1", port))
+        s.settimeout(0.1)
+        ready.set()
+        while not stop.is_set():
+            try:
+                s.recv(65535)
+            except OSError:
+                pass
+
+
+def run_arm(argv: list[str], cycles: int, io: bool) -> dict:
+    """One process of one arm, with a feeder and a sink around it: {"us", "reads", "sends"}."""
+    in_port, out_port = free_udp_port(), free_udp_port()
+    stop, ready = threading.Event(), threading.Event()
+    threads = [threading.Thread(target=_feed, args=(in_port, stop), daemon=True),
+               threading.Thread(target=_sink, args=(out_port, stop, ready), daemon=True)]
+    for t in threads:
+        t.start()
+    ready.wait(5.0)
+    try:
+        r = subprocess.run([*argv, str(cycles), str(in_port), str(out_port), str(int(io))], capture_output=True,
+                           text=True, timeout=60.0 + 2 * cycles * PERIOD_S)
+    finally:
+        stop.set()
+        for t in threads:
+            t.join()
+    if r.returncode != 0:
+        raise OSError(f"{argv[0]} exited {r.returncode}: {r.stderr.strip()[-200:]}")
+    us, reads, sends = r.stdout.split()
+    return {"us": float(us), "reads": int(reads), "sends": int(sends)}
+
+
+def measure(rounds: int, cycles: int) -> dict:
+    with tempfile.TemporaryDirectory(prefix="host-floor-") as tmp:
+        exe = build_c(Path(tmp))
+        py = PY_SOURCE.replace("SETPOINT_BYTES", str(SETPOINT_BYTES)).replace("PERIOD_S", repr(PERIOD_S))
+        langs = {"c": [str(exe)], "python": [sys.executable, "-I", "-c", py]}
+        runs: dict[str, dict[str, list[dict]]] = {lang: {"sleep": [], "sleep_io": []} for lang in langs}
+        for _ in range(rounds):
+            for lang, argv in langs.items():
+                for arm in ("sleep", "sleep_io"):
+                    runs[lang][arm].append(run_arm(argv, cycles, arm == "sleep_io"))
+    out: dict = {"rounds": rounds, "cycles": cycles, "period_ms": 1e3 * PERIOD_S}
+    for lang, arms in runs.items():
+        out[lang] = {}
+        for arm, rs in arms.items():
+            us = round(statistics.median(r["us"] for r in rs), 1)
+            out[lang][arm] = {"us_per_cycle": us, "percent_at_50hz": round(100 * us * 1e-6 / PERIOD_S, 2),
+                              "runs_us": [r["us"] for r in rs],
+                              "reads_per_cycle": round(sum(r["reads"] for r in rs) / (cycles * rounds), 2),
+                              "sends_per_cycle": round(sum(r["sends"] for r in rs) / (cycles * rounds), 2)}
+    return out
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(prog="python -m bench.host_floor", description=__doc__.splitlines()[0])
+    ap.add_argument("--rounds", type=at_least(1), default=3, help="alternated rounds of the four arms")
+    ap.add_argument("--cycles", type=at_least(1), default=500, help="20 ms cycles per arm and round")
+    ap.add_argument("--json", action="store_true", help="print one JSON object")
+    args = ap.parse_args(argv)
+    try:
+        r = measure(args.rounds, args.cycles)
+    except (OSError, subprocess.TimeoutExpired) as e:
+        print(f"bench.host_floor: {e}", file=sys.stderr)
+        return 2
+    if args.json:
+        print(json.dumps(r))
+    else:
+        for lang in ("c", "python"):
+            s, io = r[lang]["sleep"], r[lang]["sleep_io"]
+            print(f"{lang:6s}: woken every 20 ms {s['us_per_cycle']:6.1f} us ({s['percent_at_50hz']} % at 50 Hz), "
+                  f"and the tick's I/O {io['us_per_cycle']:6.1f} us ({io['percent_at_50hz']} %)")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

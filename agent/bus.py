@@ -193,6 +193,11 @@ def zenoh_config(network=None, config_file: str | None = None):
     c.insert_json5("listen/endpoints", json.dumps(list(network.listen)))
     c.insert_json5("connect/endpoints", json.dumps(list(network.connect)))
     c.insert_json5("scouting/multicast/enabled", "true" if network.multicast else "false")
+    # Zenoh's shared-memory transport off. Its default puts every put, query or reply above 3 KB through a 16 MiB
+    # pool mapped into the sender (+26 MB of RSS: bench.scale's agents at 48 vehicles, whose probe statuses grow
+    # that large), with two watchdog threads, and leaves its /dev/shm files behind even after a clean close. Our
+    # messages are a few hundred bytes, and SHM only serves sessions on one host anyway.
+    c.insert_json5("transport/shared_memory/enabled", "false")
     if network.multicast:
         c.insert_json5("scouting/multicast/interface", json.dumps(network.multicast_interface))
     lease_ms = getattr(network, "lease_ms", None)

@@ -118,6 +118,7 @@ def zcfg():
     c.insert_json5("mode", '"peer"')
     c.insert_json5("listen/endpoints", '["tcp/127.0.0.1:0"]')
     c.insert_json5("scouting/multicast/interface", '"lo"')
+    c.insert_json5("transport/shared_memory/enabled", "false")  # leaves nothing in /dev/shm, as agent.bus's
     return c
 
 
@@ -393,13 +394,15 @@ def test_agents_of_one_process_share_one_session_unless_each_has_its_own_config(
         for vid in (1, 2, 3):
             zf = tmp_path / f"z{vid}.json5"
             zf.write_text(json.dumps({"mode": "client", "connect": {"endpoints": [endpoint]},
-                                      "listen": {"endpoints": []}, "scouting": {"multicast": {"enabled": False}}}))
+                                      "listen": {"endpoints": []}, "scouting": {"multicast": {"enabled": False}},
+                                      "transport": {"shared_memory": {"enabled": False}}}))
             extra += ["--zenoh", str(zf)]
     rc = zenoh.Config()
     rc.insert_json5("mode", '"router"')
     rc.insert_json5("listen/endpoints", f'["{endpoint}"]')
     rc.insert_json5("scouting/multicast/enabled", "false")
     rc.insert_json5("adminspace/enabled", "true")
+    rc.insert_json5("transport/shared_memory/enabled", "false")
     with zenoh.open(rc) as s:
         w = Watcher(s, name)
         spawn(agent_cmd(path, 1, "--id", "2", "--id", "3", *extra))

@@ -5,6 +5,7 @@ the lastcmd queryable used by late joiners."""
 from __future__ import annotations
 
 import json
+import socket
 import sys
 import threading
 import time
@@ -31,6 +32,7 @@ def cfg():
     c.insert_json5("mode", '"peer"')
     c.insert_json5("listen/endpoints", '["tcp/127.0.0.1:0"]')
     c.insert_json5("scouting/multicast/interface", '"lo"')
+    c.insert_json5("transport/shared_memory/enabled", "false")  # leaves nothing in /dev/shm, as agent.bus's
     return c
 
 
@@ -147,6 +149,56 @@ def test_zenoh_config_defaults_are_loopback(tmp_path):
     f.write_text('{ mode: "client", connect: { endpoints: ["tcp/127.0.0.1:7999"] } }')
     c2 = zenoh_config(Network(), str(f))
     assert json.loads(c2.get_json("mode")) == "client"
+
+
+def test_sessions_leave_no_shared_memory_behind(fleet_name):
+    """Zenoh's shared-memory transport is off in our sessions: with it on (Zenoh's default), a put above 3 KB
+    maps a 16 MiB pool into the sender (bench.scale's agents at 48 vehicles: 69 MB of RSS instead of 43, their
+    probe's statuses being that large) and leaves a 1.25 MiB file in /dev/shm after both sessions have closed."""
+    from pathlib import Path
+
+    from agent.bus import zenoh_config
+    from agent.scenario import Network
+    from sim.ports import free_port
+
+    def shm_files() -> set[str]:
+        return {p.name for p in Path("/dev/shm").glob("*.zenoh")}
+
+    assert json.loads(zenoh_config(Network()).get_json("transport/shared_memory/enabled")) is False
+    before = shm_files()
+    got: list[int] = []
+    endpoint = f"tcp/127.0.0.1:{free_port(socket.SOCK_STREAM)}"
+    with zenoh.open(zenoh_config(Network(listen=(endpoint,), multicast=False))) as a:
+        with zenoh.open(zenoh_config(Network(listen=(), connect=(endpoint,), multicast=False))) as b:
+            sub = b.declare_subscriber(state_key(fleet_name, 1), lambda s: got.append(len(s.payload.to_bytes())))
+            pub = a.declare_publisher(state_key(fleet_name, 1))
+            assert wait(lambda: pub.matching_status.matching, 10.0)
+            for _ in range(5):
+                pub.put(bytes(8000))
+            assert wait(lambda: len(got) == 5, 5.0), got
+            sub.undeclare()
+    assert got == [8000] * 5
+    assert shm_files() - before == set()
+
+
+def test_every_zenoh_config_we_ship_or_write_turns_shared_memory_off(tmp_path):
+    from pathlib import Path
+
+    from launcher import keys, secure
+    from launcher.router import router_config
+
+    deploy = Path(__file__).resolve().parents[1] / "deploy"
+    configs = {p.name: zenoh.Config.from_file(str(p)) for p in sorted(deploy.glob("*.json5"))}
+    assert len(configs) == 3, configs
+    configs["router_config()"] = router_config()
+    keys.init_ca(tmp_path)
+    for cn in (secure.ROUTER_CN, keys.vehicle_cn(1)):
+        keys.issue(tmp_path, cn)
+    for name, cfg in (("secure.router_config", secure.router_config(tmp_path, "f1", {1: ()}, 7447)),
+                      ("secure.client_config", secure.client_config(tmp_path, keys.vehicle_cn(1), 7447))):
+        configs[name] = zenoh.Config.from_file(str(secure.write_config(tmp_path / f"{name}.json5", cfg)))
+    for name, cfg in configs.items():
+        assert json.loads(cfg.get_json("transport/shared_memory/enabled")) is False, name
 
 
 @pytest.mark.parametrize("intake", ["arrival", "tick"])

@@ -115,12 +115,13 @@ class DeployLab(NetLab):
             cfg = {"mode": "client", "listen": {"endpoints": []},
                    "connect": {"endpoints": [self.router_endpoint()],
                                "retry": {"period_init_ms": 200, "period_max_ms": 1000, "period_increase_factor": 1.5}},
-                   "scouting": {"multicast": {"enabled": False}}, "transport": {"link": {"tx": tx}}}
+                   "scouting": {"multicast": {"enabled": False}},
+                   "transport": {"link": {"tx": tx}, "shared_memory": {"enabled": False}}}  # as deploy/*.json5
         else:  # peer: discover each other by multicast on the namespace's own interface only
             cfg = {"mode": "peer", "listen": {"endpoints": [f"tcp/{self.addr(member)}:7447"]},
                    "connect": {"endpoints": []},
                    "scouting": {"multicast": {"enabled": True, "interface": "eth0"}, "gossip": {"enabled": True}},
-                   "transport": {"link": {"tx": tx}}}
+                   "transport": {"link": {"tx": tx}, "shared_memory": {"enabled": False}}}
         path.write_text(json.dumps(cfg, indent=1))
         return path
 

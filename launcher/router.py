@@ -37,7 +37,7 @@ def router_config(listen=DEFAULT_LISTEN, connect=(), lease_ms: int | None = None
     c.insert_json5("mode", '"router"')
     c.insert_json5("listen/endpoints", json.dumps(list(listen)))
     c.insert_json5("connect/endpoints", json.dumps(list(connect)))
-    c.insert_json5("transport/shared_memory/enabled", "false")  # as agent.bus.zenoh_config says why
+    c.insert_json5("transport/shared_memory/enabled", "false")  # off, as in agent.bus.zenoh_config (which says why)
     if multicast_interface:
         c.insert_json5("scouting/multicast/enabled", "true")
         c.insert_json5("scouting/multicast/interface", json.dumps(multicast_interface))

@@ -156,7 +156,7 @@ def tls_section(keys_dir: str | Path, cn: str) -> dict:
 
 def _base(mode: str, tls: dict) -> dict:
     return {"mode": mode, "scouting": {"multicast": {"enabled": False}, "gossip": {"enabled": False}},
-            "transport": {"link": {"tls": tls}, "shared_memory": {"enabled": False}}}  # agent.bus.zenoh_config: why
+            "transport": {"link": {"tls": tls}, "shared_memory": {"enabled": False}}}  # SHM off: agent.bus.zenoh_config
 
 
 def router_config(keys_dir: str | Path, fleet: str, parents: Mapping[int, Iterable[int]], port: int) -> dict:

@@ -13,7 +13,8 @@ What it is for: a Python agent's tick costs several times its lockstep time in r
 thirteenth pass could not find a way of waiting that kept it warm. The C arms are what no agent on this host can
 go under: the price of waking and of the kernel's part of the I/O. The difference between the two languages' I/O
 arms is the interpreter's share of that I/O. The rest of a real agent's CPU is its tick's own work
-(docs/PERFORMANCE.md, "What the fourteenth pass measured"). It needs a C compiler (`cc`); without one it exits 2.
+(docs/PERFORMANCE.md, "What the fourteenth pass measured and changed"). It needs a C compiler (`cc`); without
+one it exits 2.
 """
 
 from __future__ import annotations

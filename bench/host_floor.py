@@ -34,6 +34,7 @@ from pathlib import Path
 from launcher.argtypes import at_least
 from sim.ports import free_udp_port
 
+ROOT = Path(__file__).resolve().parents[1]
 PERIOD_S = 0.02
 TELEMETRY_BYTES = 100
 SETPOINT_BYTES = 60
@@ -80,30 +81,25 @@ int main(int argc, char **argv) {
 }
 """
 
-# The same loop in a bare interpreter, with the agent's read (agent/mavlink_transport.py UdpIn.recv: poll(0)
-# before each recvfrom) and time.sleep, the cheapest wait the thirteenth pass measured.
+# The same loop in Python, reading through the agent's own UdpIn.recv (poll(0) before each recvfrom) and sleeping
+# with time.sleep, the cheapest wait the thirteenth pass measured. It imports only agent.mavlink_transport (stdlib
+# sockets), so the interpreter stays bare but for that one module. The setpoint goes out on the link's socket as
+# UdpIn.send does, to the sink rather than to the last sender.
 PY_SOURCE = r"""
-import select, socket, statistics, sys, time
+import statistics, sys, time
+from agent.mavlink_transport import UdpIn
 n, in_port, out_port, io = map(int, sys.argv[1:5])
-s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
-s.bind(("127.0.0.1", in_port))
-s.setblocking(False)
-pending = select.poll()
-pending.register(s, select.POLLIN)
+link = UdpIn("127.0.0.1", in_port)
 out, setpoint, cpu_ns = ("127.0.0.1", out_port), bytes(SETPOINT_BYTES), time.thread_time_ns
 us, reads, sends = [], 0, 0
 for _ in range(n):
     t0 = cpu_ns()
     time.sleep(PERIOD_S)
     if io:
-        while True:
-            events = pending.poll(0)
-            if not events or not events[0][1] & select.POLLIN:
-                break
-            s.recvfrom(65535)
-            reads += 1
-        sends += s.sendto(setpoint, out) > 0
+        reads += len(link.recv())
+        sends += link.sock.sendto(setpoint, out) > 0
     us.append((cpu_ns() - t0) / 1e3)
+link.close()
 print(round(statistics.median(us), 1), reads, sends)
 """
 
@@ -155,7 +151,7 @@ def run_arm(argv: list[str], cycles: int, io: bool) -> dict:
     ready.wait(5.0)
     try:
         r = subprocess.run([*argv, str(cycles), str(in_port), str(out_port), str(int(io))], capture_output=True,
-                           text=True, timeout=60.0 + 2 * cycles * PERIOD_S)
+                           text=True, timeout=60.0 + 2 * cycles * PERIOD_S, cwd=ROOT)
     finally:
         stop.set()
         for t in threads:
@@ -170,7 +166,7 @@ def measure(rounds: int, cycles: int) -> dict:
     with tempfile.TemporaryDirectory(prefix="host-floor-") as tmp:
         exe = build_c(Path(tmp))
         py = PY_SOURCE.replace("SETPOINT_BYTES", str(SETPOINT_BYTES)).replace("PERIOD_S", repr(PERIOD_S))
-        langs = {"c": [str(exe)], "python": [sys.executable, "-I", "-c", py]}
+        langs = {"c": [str(exe)], "python": [sys.executable, "-c", py]}  # run from ROOT: this checkout's agent
         runs: dict[str, dict[str, list[dict]]] = {lang: {"sleep": [], "sleep_io": []} for lang in langs}
         for _ in range(rounds):
             for lang, argv in langs.items():

@@ -10,6 +10,7 @@ import sys
 import threading
 import time
 import uuid
+from pathlib import Path
 
 import pytest
 import zenoh
@@ -155,8 +156,6 @@ def test_sessions_leave_no_shared_memory_behind(fleet_name):
     """Zenoh's shared-memory transport is off in our sessions: with it on (Zenoh's default), a put above 3 KB
     maps a 16 MiB pool into the sender (bench.scale's agents at 48 vehicles: 69 MB of RSS instead of 43, their
     probe's statuses being that large) and leaves a 1.25 MiB file in /dev/shm after both sessions have closed."""
-    from pathlib import Path
-
     from agent.bus import zenoh_config
     from agent.scenario import Network
     from sim.ports import free_port
@@ -182,8 +181,6 @@ def test_sessions_leave_no_shared_memory_behind(fleet_name):
 
 
 def test_every_zenoh_config_we_ship_or_write_turns_shared_memory_off(tmp_path):
-    from pathlib import Path
-
     from launcher import keys, secure
     from launcher.router import router_config
 

@@ -4,15 +4,21 @@
 
 Each cycle sleeps 20 ms (a 50 Hz tick's gap), then does what the agent's main thread asks the kernel for at a
 tick: poll(0) and recvfrom until the MAVLink socket is empty (a 100-byte datagram arrives every 20 ms from a
-feeder thread of this process, as the sim's telemetry does), then one sendto of a 60-byte setpoint. Four arms, each
+feeder thread of this process, as the sim's telemetry does), then one sendto of a 60-byte setpoint. Five arms, each
 its own process, alternated R times: C and Python, each "sleep" (the wake-up only) and "sleep_io" (the wake-up
-and that I/O). Each process reports the median of its N cycles' thread CPU (`CLOCK_THREAD_CPUTIME_ID`, the sleep
-included), and how many datagrams it read and sent, so that an I/O arm is seen to have done its I/O.
+and that I/O), and Python "sleep_io_zenoh": that I/O and the agent's Zenoh traffic at a tick, through the agent's
+own `ZenohBus` as it runs onboard (`state_intake = "tick"`, the systemd unit's ZENOH_RUNTIME): the states of vehicle
+8's three parents arrive at 50 Hz from this process (as `bench.agent`'s `flight` sends them), the tick drains them
+and publishes one state. Each process reports the median of its N cycles' thread CPU (`CLOCK_THREAD_CPUTIME_ID`,
+the sleep included), and how many datagrams (and states) it read and sent, so that an I/O arm is seen to have done
+its I/O. The Zenoh arm also reports its whole process's CPU per cycle (Zenoh's threads do most of its work), and
+its `percent_at_50hz` is that one.
 
 What it is for: a Python agent's tick costs several times its lockstep time in real time on this VM, and the
 thirteenth pass could not find a way of waiting that kept it warm. The C arms are what no agent on this host can
 go under: the price of waking and of the kernel's part of the I/O. The difference between the two languages' I/O
-arms is the interpreter's share of that I/O. The rest of a real agent's CPU is its tick's own work
+arms is the interpreter's share of that I/O. The Zenoh arm is the floor of a Python agent with a Zenoh session:
+what the agent's code adds to it is the tick's own work. The rest of a real agent's CPU is its tick's own work
 (docs/PERFORMANCE.md, "What the fourteenth pass measured and changed"). It needs a C compiler (`cc`); without
 one it exits 2.
 """
@@ -21,6 +27,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import shutil
 import socket
 import statistics
@@ -31,8 +38,9 @@ import threading
 import time
 from pathlib import Path
 
+from bench.agent_flight import VID, _Parents, unit_environment
 from launcher.argtypes import at_least
-from sim.ports import free_udp_port
+from sim.ports import free_port, free_udp_port
 
 ROOT = Path(__file__).resolve().parents[1]
 PERIOD_S = 0.02
@@ -104,6 +112,53 @@ print(round(statistics.median(us), 1), reads, sends)
 """
 
 
+# The Python I/O arm with the agent's Zenoh traffic, through the agent's own ZenohBus (argv: cycles in_port
+# out_port io endpoint fleet vid parents...). Main-thread CPU per cycle as above, and the whole process's CPU over
+# the same cycles; the state it publishes is one of the parents' (a real state message, of the real size).
+PY_ZENOH_SOURCE = r"""
+import os, statistics, sys, time
+from agent.bus import ZenohBus, zenoh_config
+from agent.clock import RunClock
+from agent.mavlink_transport import UdpIn
+from agent.scenario import Network
+import zenoh
+n, in_port, out_port, io = map(int, sys.argv[1:5])
+endpoint, fleet, vid, parents = sys.argv[5], sys.argv[6], int(sys.argv[7]), [int(p) for p in sys.argv[8:]]
+link = UdpIn("127.0.0.1", in_port)
+out, setpoint, cpu_ns = ("127.0.0.1", out_port), bytes(SETPOINT_BYTES), time.thread_time_ns
+cfg = zenoh_config(Network(listen=(), connect=(endpoint,), multicast=False))
+with zenoh.open(cfg) as session:
+    bus = ZenohBus(session, fleet, vid, parents, RunClock(), state_intake="tick")
+    try:
+        seen, deadline = {}, time.monotonic() + 20.0
+        while (len(seen) < len(parents) or not bus.pub_state.matching_status.matching) and time.monotonic() < deadline:
+            time.sleep(PERIOD_S)
+            seen.update((p, data) for p, _, data in bus.drain_states())
+        if len(seen) < len(parents):
+            sys.exit(f"states from {sorted(seen)} of parents {parents} within 20 s")
+        state = seen[parents[0]]
+        for _ in range(50):  # settle: the links are up, the first samples are through
+            time.sleep(PERIOD_S)
+            bus.drain_states()
+        link.recv()
+        us, reads, sends, states = [], 0, 0, 0
+        p0 = time.process_time_ns()
+        for _ in range(n):
+            t0 = cpu_ns()
+            time.sleep(PERIOD_S)
+            reads += len(link.recv())
+            sends += link.sock.sendto(setpoint, out) > 0
+            states += len(bus.drain_states())
+            bus.publish_state(state)
+            us.append((cpu_ns() - t0) / 1e3)
+        process_us = (time.process_time_ns() - p0) / 1e3 / n
+    finally:
+        bus.close()
+link.close()
+print(round(statistics.median(us), 1), reads, sends, states, round(process_us, 1))
+"""
+
+
 def build_c(workdir: Path) -> Path:
     """Compile the C arm into workdir; OSError when there is no C compiler or it fails."""
     cc = shutil.which("cc") or shutil.which("gcc")
@@ -140,8 +195,62 @@ def _sink(port: int, stop: threading.Event, ready: threading.Event) -> None:
                 pass
 
 
-def run_arm(argv: list[str], cycles: int, io: bool) -> dict:
-    """One process of one arm, with a feeder and a sink around it: {"us", "reads", "sends"}."""
+class _ZenohParents:
+    """The parents' state streams for the Zenoh arm: vehicle VID of bench.agent's generated 8-vehicle scenario, its
+    parents published from here as `bench.agent`'s flight does (`_Parents`, one ZenohBus each, 50 Hz), on a
+    session that listens on one loopback port for the arm to connect to."""
+
+    def __init__(self, workdir: Path):
+        from agent.scenario import load_scenario
+        from bench.scenario_gen import write
+
+        path = workdir / "floor.toml"
+        write(path, 8, rate_hz=1.0 / PERIOD_S, duration_s=600.0, fleet=f"floor{os.getpid()}", state_intake="tick")
+        self.sc = load_scenario(path)
+        self.parents = [e.parent for e in self.sc.parents(VID)]
+        self.endpoint = f"tcp/127.0.0.1:{free_port(socket.SOCK_STREAM)}"
+        self.delivered = 0
+
+    def __enter__(self):
+        import zenoh
+
+        from agent.bus import state_key, zenoh_config
+        from agent.clock import RunClock
+        from agent.scenario import Network
+
+        self._session = zenoh.open(zenoh_config(Network(listen=(self.endpoint,), multicast=False)))
+        try:
+            self._feed = _Parents(self._session, self.sc, self.parents, RunClock(), 1.0 / PERIOD_S).__enter__()
+            # The agent's children: its state has somewhere to go, as onboard, and is counted here, so that an
+            # arm publishing on a key nobody reads (it costs a third less) is seen.
+            self._child = self._session.declare_subscriber(state_key(self.sc.fleet, VID), self._on_state)
+        except BaseException:
+            self._session.close()
+            raise
+        return self
+
+    def __exit__(self, *exc) -> None:
+        try:
+            self._child.undeclare()
+            self._feed.__exit__(*exc)
+        finally:
+            self._session.close()
+
+    def _on_state(self, _sample) -> None:
+        self.delivered += 1  # Zenoh's one callback thread for this subscriber: no other writer
+
+    def take_delivered(self) -> int:
+        """The arm's states received here since the last call."""
+        n, self.delivered = self.delivered, 0
+        return n
+
+    def argv_tail(self) -> list[str]:
+        return [self.endpoint, self.sc.fleet, str(VID), *map(str, self.parents)]
+
+
+def run_arm(argv: list[str], cycles: int, io: bool, env: dict | None = None, tail: list[str] = ()) -> dict:
+    """One process of one arm, with a feeder and a sink around it: {"us", "reads", "sends"} (and "states",
+    "process_us" for the Zenoh arm)."""
     in_port, out_port = free_udp_port(), free_udp_port()
     stop, ready = threading.Event(), threading.Event()
     threads = [threading.Thread(target=_feed, args=(in_port, stop), daemon=True),
@@ -150,37 +259,66 @@ def run_arm(argv: list[str], cycles: int, io: bool) -> dict:
         t.start()
     ready.wait(5.0)
     try:
-        r = subprocess.run([*argv, str(cycles), str(in_port), str(out_port), str(int(io))], capture_output=True,
-                           text=True, timeout=60.0 + 2 * cycles * PERIOD_S, cwd=ROOT)
+        r = subprocess.run([*argv, str(cycles), str(in_port), str(out_port), str(int(io)), *tail],
+                           capture_output=True, text=True, timeout=60.0 + 2 * cycles * PERIOD_S, cwd=ROOT, env=env)
     finally:
         stop.set()
         for t in threads:
             t.join()
     if r.returncode != 0:
         raise OSError(f"{argv[0]} exited {r.returncode}: {r.stderr.strip()[-200:]}")
-    us, reads, sends = r.stdout.split()
-    return {"us": float(us), "reads": int(reads), "sends": int(sends)}
+    us, reads, sends, *zenoh = r.stdout.split()
+    out = {"us": float(us), "reads": int(reads), "sends": int(sends)}
+    if zenoh:
+        out["states"], out["process_us"] = int(zenoh[0]), float(zenoh[1])
+    return out
+
+
+def onboard_env() -> dict:
+    """This environment with the agent's systemd unit's ZENOH_RUNTIME (Zenoh's runtimes on one thread), as the
+    agent runs onboard."""
+    env = dict(os.environ)
+    runtime = unit_environment("ZENOH_RUNTIME")
+    if runtime:
+        env["ZENOH_RUNTIME"] = runtime
+    return env
+
+
+def _source(text: str) -> str:
+    return text.replace("SETPOINT_BYTES", str(SETPOINT_BYTES)).replace("PERIOD_S", repr(PERIOD_S))
 
 
 def measure(rounds: int, cycles: int) -> dict:
     with tempfile.TemporaryDirectory(prefix="host-floor-") as tmp:
         exe = build_c(Path(tmp))
-        py = PY_SOURCE.replace("SETPOINT_BYTES", str(SETPOINT_BYTES)).replace("PERIOD_S", repr(PERIOD_S))
-        langs = {"c": [str(exe)], "python": [sys.executable, "-c", py]}  # run from ROOT: this checkout's agent
+        langs = {"c": [str(exe)], "python": [sys.executable, "-c", _source(PY_SOURCE)]}  # from ROOT: this agent
         runs: dict[str, dict[str, list[dict]]] = {lang: {"sleep": [], "sleep_io": []} for lang in langs}
-        for _ in range(rounds):
-            for lang, argv in langs.items():
-                for arm in ("sleep", "sleep_io"):
-                    runs[lang][arm].append(run_arm(argv, cycles, arm == "sleep_io"))
+        runs["python"]["sleep_io_zenoh"] = []
+        zenoh_argv, env = [sys.executable, "-c", _source(PY_ZENOH_SOURCE)], onboard_env()
+        with _ZenohParents(Path(tmp)) as parents:
+            for _ in range(rounds):
+                for lang, argv in langs.items():
+                    for arm in ("sleep", "sleep_io"):
+                        runs[lang][arm].append(run_arm(argv, cycles, arm == "sleep_io"))
+                parents.take_delivered()
+                r = run_arm(zenoh_argv, cycles, True, env=env, tail=parents.argv_tail())
+                r["delivered"] = parents.take_delivered()  # one put per measured cycle, none before
+                runs["python"]["sleep_io_zenoh"].append(r)
     out: dict = {"rounds": rounds, "cycles": cycles, "period_ms": 1e3 * PERIOD_S}
     for lang, arms in runs.items():
         out[lang] = {}
         for arm, rs in arms.items():
             us = round(statistics.median(r["us"] for r in rs), 1)
-            out[lang][arm] = {"us_per_cycle": us, "percent_at_50hz": round(100 * us * 1e-6 / PERIOD_S, 2),
-                              "runs_us": [r["us"] for r in rs],
-                              "reads_per_cycle": round(sum(r["reads"] for r in rs) / (cycles * rounds), 2),
-                              "sends_per_cycle": round(sum(r["sends"] for r in rs) / (cycles * rounds), 2)}
+            a = out[lang][arm] = {"us_per_cycle": us, "percent_at_50hz": round(100 * us * 1e-6 / PERIOD_S, 2),
+                                  "runs_us": [r["us"] for r in rs],
+                                  "reads_per_cycle": round(sum(r["reads"] for r in rs) / (cycles * rounds), 2),
+                                  "sends_per_cycle": round(sum(r["sends"] for r in rs) / (cycles * rounds), 2)}
+            if "process_us" in rs[0]:
+                proc = round(statistics.median(r["process_us"] for r in rs), 1)
+                a.update(process_us_per_cycle=proc, percent_at_50hz=round(100 * proc * 1e-6 / PERIOD_S, 2),
+                         process_runs_us=[r["process_us"] for r in rs],
+                         states_per_cycle=round(sum(r["states"] for r in rs) / (cycles * rounds), 2),
+                         delivered_per_cycle=round(min(r["delivered"] for r in rs) / cycles, 2))
     return out
 
 
@@ -202,6 +340,9 @@ def main(argv: list[str] | None = None) -> int:
             s, io = r[lang]["sleep"], r[lang]["sleep_io"]
             print(f"{lang:6s}: woken every 20 ms {s['us_per_cycle']:6.1f} us ({s['percent_at_50hz']} % at 50 Hz), "
                   f"and the tick's I/O {io['us_per_cycle']:6.1f} us ({io['percent_at_50hz']} %)")
+        z = r["python"]["sleep_io_zenoh"]
+        print(f"python: and the agent's Zenoh traffic {z['process_us_per_cycle']:6.1f} us ({z['percent_at_50hz']} %, "
+              f"the whole process; main thread {z['us_per_cycle']:.1f} us)")
     return 0
 
 

@@ -83,6 +83,14 @@ def test_host_floor_shape():
         # per cycle, so they measured what they claim to
         assert (sleep["reads_per_cycle"], sleep["sends_per_cycle"]) == (0.0, 0.0), lang
         assert io["sends_per_cycle"] == 1.0 and 0.7 <= io["reads_per_cycle"] <= 1.3, (lang, io)
+    # the Zenoh arm: the same I/O, the three parents' states drained at the tick (50 Hz each) and its own state
+    # published to a subscriber that received one a cycle; its percentage is its whole process's, Zenoh's threads
+    # included, so it is above its main thread's
+    z = r["python"]["sleep_io_zenoh"]
+    assert z["sends_per_cycle"] == 1.0 and 0.7 <= z["reads_per_cycle"] <= 1.3, z
+    assert 2.4 <= z["states_per_cycle"] <= 3.6 and z["delivered_per_cycle"] >= 0.9, z
+    assert z["process_us_per_cycle"] > z["us_per_cycle"] > 0 and z["process_runs_us"] == [z["process_us_per_cycle"]]
+    assert z["percent_at_50hz"] == pytest.approx(z["process_us_per_cycle"] / 200, abs=0.006)
 
 
 def test_host_floor_without_a_compiler_says_so_in_one_line():

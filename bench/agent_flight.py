@@ -5,7 +5,8 @@
   `formation-agent` for it, meeting over MAVLink on UDP loopback (no relay between them);
 - this process, in the role of the rest of the fleet: one Zenoh session publishing the states of vehicle 8's
   three parents (4, 6, 7) at the control rate, at their slots (the scenario's centre is static), with the wire
-  format and Zenoh QoS the agents use (a `ZenohBus` for each); and the operator's `takeoff` and `start`.
+  format and Zenoh QoS the agents use (a `ZenohBus` for each); the operator's `takeoff` and `start`; and, as the
+  operator and the children do, a subscriber on the agent's own state (`state_out_hz`: what reached it).
 The agent takes off, starts the formation, then its whole process's CPU (every thread: `/proc/<pid>/task/*/
 schedstat`, ns) is read over S seconds of formation flight, after 3 s for the transient. Also reported: the
 same by thread name (the main thread is "main"), its RSS, the loop's rate from its status, and the sim process's
@@ -26,7 +27,7 @@ from collections import Counter
 from pathlib import Path
 
 from agent import wire
-from agent.bus import ZenohBus, cmd_key, status_key, zenoh_config
+from agent.bus import ZenohBus, cmd_key, state_key, status_key, zenoh_config
 from agent.clock import RunClock
 from agent.formation import FormationPlan
 from agent.scenario import load_scenario
@@ -145,6 +146,16 @@ def flight(scenario_path: Path, seconds: float, agent_argv: list[str] | None = N
                 statuses["last"] = wire.decode_status(sample.payload.to_bytes())
 
             sub = zs.declare_subscriber(status_key(sc.fleet, VID), on_status)
+            # The agent's own state goes where it goes in any flight: to its children and to the operator
+            # (launcher/operator.py subscribes to every vehicle's state). Delivering it is part of the agent's
+            # CPU (~0.4 points at 50 Hz, 15th pass); before that pass nobody here listened, and its puts went
+            # nowhere.
+            states_out = [0]
+
+            def on_state(_sample) -> None:
+                states_out[0] += 1  # one Zenoh callback thread for this subscriber: no other writer
+
+            state_sub = zs.declare_subscriber(state_key(sc.fleet, VID), on_state)
             pub = zs.declare_publisher(cmd_key(sc.fleet), congestion_control=zenoh.CongestionControl.BLOCK)
 
             deadline = time.monotonic() + 20.0
@@ -162,11 +173,14 @@ def flight(scenario_path: Path, seconds: float, agent_argv: list[str] | None = N
             _wait_for(statuses, flying_formation, 10.0, "fly in formation")
             time.sleep(WARMUP_S)
             t0, cpu0, sim0 = time.monotonic(), thread_cpu_ns(agent.pid), thread_cpu_ns(sim_proc.pid)
+            out0 = states_out[0]
             time.sleep(seconds)
             t1, cpu1, sim1 = time.monotonic(), thread_cpu_ns(agent.pid), thread_cpu_ns(sim_proc.pid)
+            out1 = states_out[0]
             rss = rss_mb(agent.pid)
             st = _wait_for(statuses, lambda st: st.get("t", 0.0) > clock.now() - 1.0, 2.0, "report its status")
             sub.undeclare()
+            state_sub.undeclare()
             pub.undeclare()
     finally:
         for p in procs:
@@ -189,4 +203,5 @@ def flight(scenario_path: Path, seconds: float, agent_argv: list[str] | None = N
     return {"seconds": round(t1 - t0, 2), "parents": len(parents), "rate_hz": st["loop"]["rate_hz"],
             "cpu_percent": round(100.0 * total / wall_ns, 2),
             "cpu_percent_by_thread": {k: round(100.0 * v / wall_ns, 2) for k, v in by_name.most_common()},
-            "rss_mb": round(rss, 1), "sim_cpu_percent": round(100.0 * sim_ns / wall_ns, 2)}
+            "rss_mb": round(rss, 1), "sim_cpu_percent": round(100.0 * sim_ns / wall_ns, 2),
+            "state_out_hz": round((out1 - out0) / (t1 - t0), 1)}

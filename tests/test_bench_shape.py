@@ -48,8 +48,9 @@ def test_agent_shape():
     for key in ("flight", "flight_tick", "flight_onboard"):
         f = r[key]
         assert set(f) == {"seconds", "parents", "rate_hz", "cpu_percent", "cpu_percent_by_thread", "rss_mb",
-                          "sim_cpu_percent"}, key
+                          "sim_cpu_percent", "state_out_hz"}, key
         assert f["sim_cpu_percent"] > 0  # the sim ran 1 kHz physics meanwhile
+        assert 40.0 < f["state_out_hz"] < 60.0, key  # its state went out to a listener, one a tick, as in a flight
         assert f["parents"] == 3 and f["seconds"] >= 1.0 and 45.0 < f["rate_hz"] < 55.0 and 0 < f["rss_mb"] < 200
         assert f["cpu_percent_by_thread"]["main"] > 0
         assert abs(sum(f["cpu_percent_by_thread"].values()) - f["cpu_percent"]) < 0.1

@@ -116,13 +116,13 @@ print(round(statistics.median(us), 1), reads, sends)
 # out_port io endpoint fleet vid parents...). Main-thread CPU per cycle as above, and the whole process's CPU over
 # the same cycles; the state it publishes is one of the parents' (a real state message, of the real size).
 PY_ZENOH_SOURCE = r"""
-import os, statistics, sys, time
+import statistics, sys, time
 from agent.bus import ZenohBus, zenoh_config
 from agent.clock import RunClock
 from agent.mavlink_transport import UdpIn
 from agent.scenario import Network
 import zenoh
-n, in_port, out_port, io = map(int, sys.argv[1:5])
+n, in_port, out_port = map(int, sys.argv[1:4])  # argv[4], io, is always 1 here
 endpoint, fleet, vid, parents = sys.argv[5], sys.argv[6], int(sys.argv[7]), [int(p) for p in sys.argv[8:]]
 link = UdpIn("127.0.0.1", in_port)
 out, setpoint, cpu_ns = ("127.0.0.1", out_port), bytes(SETPOINT_BYTES), time.thread_time_ns
@@ -220,10 +220,10 @@ class _ZenohParents:
 
         self._session = zenoh.open(zenoh_config(Network(listen=(self.endpoint,), multicast=False)))
         try:
+            # The agent's children and operator: its state has somewhere to go, as in a flight, and is counted
+            # here, so that an arm whose puts reach nobody (~0.3 points cheaper, and wrong) is seen.
+            self._listener = self._session.declare_subscriber(state_key(self.sc.fleet, VID), self._on_state)
             self._feed = _Parents(self._session, self.sc, self.parents, RunClock(), 1.0 / PERIOD_S).__enter__()
-            # The agent's children: its state has somewhere to go, as onboard, and is counted here, so that an
-            # arm publishing on a key nobody reads (it costs a third less) is seen.
-            self._child = self._session.declare_subscriber(state_key(self.sc.fleet, VID), self._on_state)
         except BaseException:
             self._session.close()
             raise
@@ -231,10 +231,9 @@ class _ZenohParents:
 
     def __exit__(self, *exc) -> None:
         try:
-            self._child.undeclare()
-            self._feed.__exit__(*exc)
+            self._feed.__exit__(*exc)  # stops the parents' thread and undeclares their buses
         finally:
-            self._session.close()
+            self._session.close()  # and with it the subscriber
 
     def _on_state(self, _sample) -> None:
         self.delivered += 1  # Zenoh's one callback thread for this subscriber: no other writer

@@ -59,7 +59,7 @@ from agent import wire
 from agent.controller import VehicleController
 from agent.formation import FormationPlan
 from agent.scenario import load_scenario
-from bench.agent_flight import flight, unit_environment
+from bench.agent_flight import flight, onboard_environment
 from bench.host_costs import host_costs, median_us
 from bench.scenario_gen import write
 from launcher.argtypes import at_least
@@ -348,9 +348,9 @@ def _measure(a) -> dict:
         res["host_us"] = host_costs(LOOP_SCALE, REPS)
         runs = [startup(path, fleet) for _ in range(a.startup_runs)]
         if a.flight_seconds > 0:
-            runtime = unit_environment("ZENOH_RUNTIME")
-            onboard = None if runtime is None else ["env", f"ZENOH_RUNTIME={runtime}", sys.executable, "-m",
-                                                    "agent.main"]
+            env = onboard_environment()
+            onboard = None if not env else ["env", *(f"{k}={v}" for k, v in env.items()), sys.executable, "-m",
+                                            "agent.main"]
             for key, intake, argv in (("flight", "arrival", None), ("flight_tick", "tick", None),
                                       ("flight_onboard", "tick", onboard)):
                 flight_path = Path(d) / f"{key}8.toml"

@@ -75,6 +75,28 @@ def thread_cpu_ns(pid: int) -> dict[int, tuple[str, int]]:
     return out
 
 
+def onboard_environment() -> dict[str, str]:
+    """The variables of the systemd unit's environment that change how the agent runs (ZENOH_RUNTIME: Zenoh's
+    runtimes on one thread), for a benchmark to run the agent as onboard; empty if the unit sets none."""
+    runtime = unit_environment("ZENOH_RUNTIME")
+    return {} if runtime is None else {"ZENOH_RUNTIME": runtime}
+
+
+class StateListener:
+    """A subscriber on one vehicle's state, as the operator (launcher/operator.py) and the children have: the
+    state then goes somewhere, as in any flight, and `count` says how much of it arrived."""
+
+    def __init__(self, session, fleet: str, vid: int):
+        self.count = 0
+        self._sub = session.declare_subscriber(state_key(fleet, vid), self._on_state)
+
+    def _on_state(self, _sample) -> None:
+        self.count += 1  # Zenoh's one callback thread for this subscriber: no other writer
+
+    def undeclare(self) -> None:
+        self._sub.undeclare()
+
+
 class _Parents:
     """The parents' state streams at the control rate (a thread), each through its own ZenohBus."""
 
@@ -146,16 +168,9 @@ def flight(scenario_path: Path, seconds: float, agent_argv: list[str] | None = N
                 statuses["last"] = wire.decode_status(sample.payload.to_bytes())
 
             sub = zs.declare_subscriber(status_key(sc.fleet, VID), on_status)
-            # The agent's own state goes where it goes in any flight: to its children and to the operator
-            # (launcher/operator.py subscribes to every vehicle's state). Delivering it is part of the agent's
-            # CPU (~0.4 points at 50 Hz, 15th pass); before that pass nobody here listened, and its puts went
-            # nowhere.
-            states_out = [0]
-
-            def on_state(_sample) -> None:
-                states_out[0] += 1  # one Zenoh callback thread for this subscriber: no other writer
-
-            state_sub = zs.declare_subscriber(state_key(sc.fleet, VID), on_state)
+            # Delivering the agent's state is part of its CPU (~0.4 points at 50 Hz, 15th pass); before that
+            # pass nobody here listened, and its puts went nowhere.
+            listener = StateListener(zs, sc.fleet, VID)
             pub = zs.declare_publisher(cmd_key(sc.fleet), congestion_control=zenoh.CongestionControl.BLOCK)
 
             deadline = time.monotonic() + 20.0
@@ -173,14 +188,14 @@ def flight(scenario_path: Path, seconds: float, agent_argv: list[str] | None = N
             _wait_for(statuses, flying_formation, 10.0, "fly in formation")
             time.sleep(WARMUP_S)
             t0, cpu0, sim0 = time.monotonic(), thread_cpu_ns(agent.pid), thread_cpu_ns(sim_proc.pid)
-            out0 = states_out[0]
+            out0 = listener.count
             time.sleep(seconds)
             t1, cpu1, sim1 = time.monotonic(), thread_cpu_ns(agent.pid), thread_cpu_ns(sim_proc.pid)
-            out1 = states_out[0]
+            out1 = listener.count
             rss = rss_mb(agent.pid)
             st = _wait_for(statuses, lambda st: st.get("t", 0.0) > clock.now() - 1.0, 2.0, "report its status")
             sub.undeclare()
-            state_sub.undeclare()
+            listener.undeclare()
             pub.undeclare()
     finally:
         for p in procs:

@@ -38,7 +38,11 @@ import threading
 import time
 from pathlib import Path
 
-from bench.agent_flight import VID, _Parents, unit_environment
+from agent.bus import zenoh_config
+from agent.clock import RunClock
+from agent.scenario import Network, load_scenario
+from bench.agent_flight import VID, StateListener, _Parents, onboard_environment
+from bench.scenario_gen import write
 from launcher.argtypes import at_least
 from sim.ports import free_port, free_udp_port
 
@@ -201,28 +205,21 @@ class _ZenohParents:
     session that listens on one loopback port for the arm to connect to."""
 
     def __init__(self, workdir: Path):
-        from agent.scenario import load_scenario
-        from bench.scenario_gen import write
-
         path = workdir / "floor.toml"
         write(path, 8, rate_hz=1.0 / PERIOD_S, duration_s=600.0, fleet=f"floor{os.getpid()}", state_intake="tick")
         self.sc = load_scenario(path)
         self.parents = [e.parent for e in self.sc.parents(VID)]
         self.endpoint = f"tcp/127.0.0.1:{free_port(socket.SOCK_STREAM)}"
-        self.delivered = 0
+        self._taken = 0
 
     def __enter__(self):
         import zenoh
-
-        from agent.bus import state_key, zenoh_config
-        from agent.clock import RunClock
-        from agent.scenario import Network
 
         self._session = zenoh.open(zenoh_config(Network(listen=(self.endpoint,), multicast=False)))
         try:
             # The agent's children and operator: its state has somewhere to go, as in a flight, and is counted
             # here, so that an arm whose puts reach nobody (~0.3 points cheaper, and wrong) is seen.
-            self._listener = self._session.declare_subscriber(state_key(self.sc.fleet, VID), self._on_state)
+            self._listener = StateListener(self._session, self.sc.fleet, VID)
             self._feed = _Parents(self._session, self.sc, self.parents, RunClock(), 1.0 / PERIOD_S).__enter__()
         except BaseException:
             self._session.close()
@@ -235,12 +232,10 @@ class _ZenohParents:
         finally:
             self._session.close()  # and with it the subscriber
 
-    def _on_state(self, _sample) -> None:
-        self.delivered += 1  # Zenoh's one callback thread for this subscriber: no other writer
-
     def take_delivered(self) -> int:
         """The arm's states received here since the last call."""
-        n, self.delivered = self.delivered, 0
+        count = self._listener.count
+        n, self._taken = count - self._taken, count
         return n
 
     def argv_tail(self) -> list[str]:
@@ -273,16 +268,6 @@ def run_arm(argv: list[str], cycles: int, io: bool, env: dict | None = None, tai
     return out
 
 
-def onboard_env() -> dict:
-    """This environment with the agent's systemd unit's ZENOH_RUNTIME (Zenoh's runtimes on one thread), as the
-    agent runs onboard."""
-    env = dict(os.environ)
-    runtime = unit_environment("ZENOH_RUNTIME")
-    if runtime:
-        env["ZENOH_RUNTIME"] = runtime
-    return env
-
-
 def _source(text: str) -> str:
     return text.replace("SETPOINT_BYTES", str(SETPOINT_BYTES)).replace("PERIOD_S", repr(PERIOD_S))
 
@@ -293,7 +278,7 @@ def measure(rounds: int, cycles: int) -> dict:
         langs = {"c": [str(exe)], "python": [sys.executable, "-c", _source(PY_SOURCE)]}  # from ROOT: this agent
         runs: dict[str, dict[str, list[dict]]] = {lang: {"sleep": [], "sleep_io": []} for lang in langs}
         runs["python"]["sleep_io_zenoh"] = []
-        zenoh_argv, env = [sys.executable, "-c", _source(PY_ZENOH_SOURCE)], onboard_env()
+        zenoh_argv, env = [sys.executable, "-c", _source(PY_ZENOH_SOURCE)], {**os.environ, **onboard_environment()}
         with _ZenohParents(Path(tmp)) as parents:
             for _ in range(rounds):
                 for lang, argv in langs.items():

@@ -58,6 +58,11 @@ def cpu_s(pid: int) -> float:
     return (int(fields[11]) + int(fields[12])) / CLK_TCK
 
 
+def has_environment(pid: int, name: str) -> bool:
+    """Whether process pid was started with the variable `name` in its environment."""
+    return any(e.startswith(name.encode() + b"=") for e in Path(f"/proc/{pid}/environ").read_bytes().split(b"\0"))
+
+
 def rss_mb(pid: int) -> float:
     for line in Path(f"/proc/{pid}/status").read_text().splitlines():
         if line.startswith("VmRSS:"):
@@ -69,6 +74,7 @@ class BenchFleet(MultiProcessFleet):
     """The launcher's multi-process fleet without the recorder, agents with the latency probe on."""
 
     sim_numba = False  # the sims' inner-loop kernel compiled (sim.kernel, FORMATION_SIM_NUMBA)
+    agent_env: dict[str, str] = {}  # more variables for the agents and sims, not the router (--onboard-agents)
 
     def start_processes(self) -> None:
         from launcher.operator import Operator
@@ -82,7 +88,7 @@ class BenchFleet(MultiProcessFleet):
         if self.opts.router:
             self._start_router(py, env)  # at the launcher's ROUTER_NICE
         self.operator = Operator(self.sc.fleet, self.clock, self.sc.network, watch_states=False)
-        self._start_vehicles(py, scen, env, clock_args)
+        self._start_vehicles(py, scen, {**env, **self.agent_env}, clock_args)
 
 
 def _hist_diff(a: dict | None, b: dict | None) -> dict[int, int]:
@@ -130,7 +136,7 @@ def topology_for(n: int, topology: str = "auto") -> str:
 def run(n: int, rate_hz: float, duration_s: float, port_offset: int = 5000, log=None,
         error_s: float = ERROR_S, topology: str = "auto", keep_logs: str | None = None,
         sim_numba: bool = False, sims_per_process: int = 1, pin_cpus: bool = False,
-        agents_per_process: int = 1) -> dict:
+        agents_per_process: int = 1, onboard_agents: bool = False) -> dict:
     log = log or (lambda msg: None)
     topology = topology_for(n, topology)
     if sim_numba:
@@ -143,12 +149,14 @@ def run(n: int, rate_hz: float, duration_s: float, port_offset: int = 5000, log=
         d = Path(d)
         src = d / "gen.toml"
         fleet_name = f"bench{os.getpid()}"
-        write(src, n, rate_hz=rate_hz, duration_s=WINDOW_LEAD_S + duration_s + error_s + 1.0, fleet=fleet_name)
         # Every process here reads the same host clock: the agents' clock-offset check (NTP-style pings) can only
         # see load-induced asymmetric delays, which reach 20-30 ms at 32+ vehicles on 2 cores; do not let them
         # refuse the start.
-        with open(src, "a") as f:
-            f.write("\n[comms]\nmax_clock_offset_ms = 1000.0\n")
+        comms = {"max_clock_offset_ms": 1000.0}
+        if onboard_agents:  # the onboard unit's settings: the states taken at the tick (so their age is taken there)
+            comms["state_intake"] = "tick"
+        write(src, n, rate_hz=rate_hz, duration_s=WINDOW_LEAD_S + duration_s + error_s + 1.0, fleet=fleet_name,
+              comms=comms)
         # The launcher's --router: the run's scenario then makes every session a client of that router.
         opts = LaunchOptions(scenario=str(src), out=str(d / "run"), port_offset=port_offset, quiet=True,
                              router=topology == "router", sims_per_process=sims_per_process,
@@ -158,6 +166,10 @@ def run(n: int, rate_hz: float, duration_s: float, port_offset: int = 5000, log=
         sup = Supervisor(out / "logs")
         fleet = BenchFleet(sc, out, opts, sup)
         fleet.sim_numba = sim_numba
+        if onboard_agents:
+            from bench.agent_flight import onboard_environment  # here: bench.agent_flight imports this module
+
+            fleet.agent_env = onboard_environment()
         zkey = f"bench/{fleet_name}/zenoh_pair"
         zfile = d / "zenoh_pair.json"
         try:
@@ -192,6 +204,7 @@ def run(n: int, rate_hz: float, duration_s: float, port_offset: int = 5000, log=
             wall1 = time.time()
             st1, _ = fleet.snapshot()
             rss_a = max(rss_mb(p) for p in agents.values())
+            runtime_set = sum(has_environment(p, "ZENOH_RUNTIME") for p in agents.values())
             rss_s = max(rss_mb(p) for p in sims.values())
             err = _final_error(fleet, sc, plan, start_t, error_s)
             log(f"window done; final formation error {err}")
@@ -255,6 +268,9 @@ def run(n: int, rate_hz: float, duration_s: float, port_offset: int = 5000, log=
             "topology": topology,
             "sim_kernel": "numba" if sim_numba else "python",
             "sims_per_process": sims_per_process, "agents_per_process": agents_per_process, "pin_cpus": pin_cpus,
+            # what the agents ran with: their scenario's intake, and how many had the unit's Zenoh runtime
+            "onboard_agents": onboard_agents, "agent_state_intake": sc.comms.state_intake,
+            "agents_with_zenoh_runtime": runtime_set,
             # agents whose statuses bracket the window (the rate, miss and probe figures are theirs), and processes
             # that exited meanwhile: a run with fewer than N or any exit is not a whole fleet's figure
             "agents_reporting": len(rates), "exited": len(problems), "in_formation": in_formation,
@@ -341,6 +357,8 @@ def main(argv=None) -> int:
     ap.add_argument("--agents-per-process", type=at_least(1), default=1, metavar="K",
                     help="K vehicles' agents per formation-agent process (default 1: an agent per vehicle)")
     ap.add_argument("--pin-cpus", action="store_true", help="vehicle i's agent and sim on CPU (i - 1) mod CPUs")
+    ap.add_argument("--onboard-agents", action="store_true",
+                    help="the agents as the onboard unit runs them: state_intake \"tick\" and its ZENOH_RUNTIME")
     ap.add_argument("--json", action="store_true")
     a = ap.parse_args(argv)
     try:
@@ -348,7 +366,7 @@ def main(argv=None) -> int:
                   log=None if a.json else (lambda m: print(f"[bench.scale] {m}", file=sys.stderr, flush=True)),
                   error_s=a.error_s, topology=a.topology, keep_logs=a.keep_logs, sim_numba=a.sim_numba,
                   sims_per_process=a.sims_per_process, pin_cpus=a.pin_cpus,
-                  agents_per_process=a.agents_per_process)
+                  agents_per_process=a.agents_per_process, onboard_agents=a.onboard_agents)
     except LaunchError as e:  # refused before anything started
         print(f"bench.scale: {e}", file=sys.stderr)
         return 2

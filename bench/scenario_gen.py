@@ -17,8 +17,9 @@ def parents_of(i: int) -> list[int]:
 
 
 def scenario(n: int, rate_hz: float = 50.0, duration_s: float = 30.0, virtual: bool = False, fleet: str = "bench",
-             spacing_m: float = 1.5, state_intake: str | None = None) -> dict:
-    """state_intake: the scenario's `[comms] state_intake` ("arrival" / "tick"); None leaves the default."""
+             spacing_m: float = 1.5, state_intake: str | None = None, comms: dict | None = None) -> dict:
+    """state_intake: the scenario's `[comms] state_intake` ("arrival" / "tick"); None leaves the default. comms:
+    more `[comms]` keys."""
     cols = max(1, math.ceil(math.sqrt(n)))
     vehicles, edges = [], []
     for i in range(1, n + 1):
@@ -38,8 +39,11 @@ def scenario(n: int, rate_hz: float = 50.0, duration_s: float = 30.0, virtual: b
         "formation": {"centre": {"type": "static", "position": [0.0, 0.0, 0.0]}},
         "vehicles": vehicles, "edges": edges,
     }
+    comms = dict(comms or {})
     if state_intake is not None:
-        out["comms"] = {"state_intake": state_intake}
+        comms["state_intake"] = state_intake
+    if comms:
+        out["comms"] = comms
     return out
 
 

@@ -101,17 +101,22 @@ def test_host_floor_without_a_compiler_says_so_in_one_line():
     assert out.stderr.strip() == "bench.host_floor: no C compiler (cc or gcc) on PATH"
 
 
-@pytest.mark.parametrize("n,topology,sims_per_process,agents_per_process,pin",
-                         [(2, "mesh", 1, 1, False), (2, "router", 2, 2, True)])
-def test_scale_shape(n, topology, sims_per_process, agents_per_process, pin):
+@pytest.mark.parametrize("n,topology,sims_per_process,agents_per_process,pin,onboard",
+                         [(2, "mesh", 1, 1, False, False), (2, "router", 2, 2, True, False),
+                          (2, "mesh", 1, 1, False, True)])
+def test_scale_shape(n, topology, sims_per_process, agents_per_process, pin, onboard):
     r = _run("bench.scale", "--vehicles", str(n), "--rate", "50", "--duration", "1", "--error-s", "0.5",
              "--topology", topology, "--sims-per-process", str(sims_per_process),
-             "--agents-per-process", str(agents_per_process), *(["--pin-cpus"] if pin else []), timeout=90.0)
+             "--agents-per-process", str(agents_per_process), *(["--pin-cpus"] if pin else []),
+             *(["--onboard-agents"] if onboard else []), timeout=90.0)
     assert set(r) == {"vehicles", "rate_hz", "duration_s", "achieved_rate_hz", "deadline_miss_fraction",
                       "state_age_ms", "e2e_latency_ms", "cpu_percent", "rss_mb", "zenoh_baseline_us",
                       "formation_error_final_m", "topology", "router_cpu_percent", "sim_kernel",
                       "sims_per_process", "agents_per_process", "agents_reporting", "exited", "pin_cpus",
-                      "in_formation"}
+                      "in_formation", "onboard_agents", "agent_state_intake", "agents_with_zenoh_runtime"}
+    # --onboard-agents reached the agents: the tick intake in their scenario, the runtime in their environment
+    assert r["onboard_agents"] == onboard and r["agent_state_intake"] == ("tick" if onboard else "arrival")
+    assert r["agents_with_zenoh_runtime"] == (n if onboard else 0)
     assert r["agents_reporting"] == n and r["exited"] == 0 and r["in_formation"] == n
     assert r["sims_per_process"] == sims_per_process and r["cpu_percent"]["sim_mean"] > 0 and r["pin_cpus"] == pin
     assert r["agents_per_process"] == agents_per_process and r["cpu_percent"]["agent_mean"] > 0

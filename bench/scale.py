@@ -74,7 +74,8 @@ class BenchFleet(MultiProcessFleet):
     """The launcher's multi-process fleet without the recorder, agents with the latency probe on."""
 
     sim_numba = False  # the sims' inner-loop kernel compiled (sim.kernel, FORMATION_SIM_NUMBA)
-    agent_env: dict[str, str] = {}  # more variables for the agents and sims, not the router (--onboard-agents)
+    # More variables for the vehicles' processes, not the router (--onboard-agents); the sims have no Zenoh session.
+    agent_env: dict[str, str] = {}
 
     def start_processes(self) -> None:
         from launcher.operator import Operator

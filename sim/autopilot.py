@@ -69,6 +69,9 @@ class SimAutopilot:
         # Physics step 0 (run clock s): a process simulating several vehicles gives them one, so their outer
         # ticks share boundaries and one wake-up serves them all.
         self.t0_s = clock.now() if t0_s is None else t0_s
+        # Run-clock seconds that physics time lags behind after stalls of this process that were not caught up
+        # (sim.main.run_many, MAX_CATCH_UP_S): physics time is t_s, the run clock t_s + paused_s.
+        self.paused_s = 0.0
         self.step_index = 0
         start_ned = enu_to_ned(config.start_enu_m)
         self.origin_ned = enu_to_ned(config.origin_enu_m)

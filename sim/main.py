@@ -15,6 +15,7 @@ once.
 from __future__ import annotations
 
 import argparse
+import math
 import signal
 import sys
 import time
@@ -132,6 +133,11 @@ def main(argv: list[str] | None = None) -> int:
     return 0
 
 
+# A stall of the process longer than this (run seconds) pauses the simulated world instead of being caught up.
+MAX_CATCH_UP_S = 0.1
+PAUSE_NOTE_S = 10.0
+
+
 def run_many(aps: list[SimAutopilot], clock, until_s: float | None = None) -> None:
     """Real-time loop: wake at each outer-loop tick of the run clock, read what arrived since, catch physics up,
     for every vehicle of the process in turn.
@@ -141,16 +147,33 @@ def run_many(aps: list[SimAutopilot], clock, until_s: float | None = None) -> No
     doubled them under a 100 Hz setpoint stream. Nothing is lost by waiting: a setpoint is first used by the
     outer loop at its next tick either way (PX4's controllers too run on their own schedule); what does move is a
     reply (COMMAND_ACK, PARAM_VALUE, TIMESYNC), which leaves up to one outer period (10 ms) later than on
-    arrival. Vehicles built with one t0_s share their tick boundaries, so the loop wakes once for all of them."""
-    while until_s is None or min(ap.t_s for ap in aps) < until_s:
+    arrival. Vehicles built with one t0_s share their tick boundaries, so the loop wakes once for all of them.
+
+    A process starved of CPU for longer than MAX_CATCH_UP_S does not simulate the whole stall at once: the
+    simulated world pauses for the excess (whole outer periods), as PX4 SITL's lockstep does when its simulator
+    falls behind. Caught up, the stall's physics would run on the setpoint read at its end, open loop, with the
+    telemetry the clients steer by arriving only afterwards; with the pause, the clients' setpoints queued in the
+    stall are read at the instant where physics stopped, and the vehicle flies on from there."""
+    said_s = -math.inf  # run time of the last line about a pause: at most one every PAUSE_NOTE_S
+    while until_s is None or min(ap.t_s + ap.paused_s for ap in aps) < until_s:
         now = clock.now()
         wake = None
         for ap in aps:
-            ap.advance(now)
+            period = ap.n_pos * ap.dt
+            lag = now - ap.paused_s - ap.t_s
+            if lag > MAX_CATCH_UP_S + period:
+                pause_s = math.floor((lag - MAX_CATCH_UP_S) / period) * period
+                ap.paused_s += pause_s
+                if now - said_s >= PAUSE_NOTE_S:
+                    said_s = now
+                    print(f"formation-sim: vehicle {ap.cfg.vehicle_id}: starved of CPU {lag:.2f} s, its world paused "
+                          f"{pause_s:.2f} s ({ap.paused_s:.2f} s in all): this machine runs the simulation slower "
+                          "than real time", file=sys.stderr, flush=True)
+            ap.advance(now - ap.paused_s)
             # The outer tick at step k runs when physics steps out of k: a step index on a tick boundary is a tick
             # still to run, so wake one physics step after the next boundary (not a period after: late telemetry).
             k, n_pos = ap.step_index, ap.n_pos
-            due = ap.t0_s + (-(-k // n_pos) * n_pos + 1) * ap.dt
+            due = ap.paused_s + ap.t0_s + (-(-k // n_pos) * n_pos + 1) * ap.dt
             if wake is None or due < wake:
                 wake = due
         wait = clock.wall_until(wake)

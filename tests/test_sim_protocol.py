@@ -327,19 +327,42 @@ def rig():
     r.close()
 
 
-def test_a_starved_sim_fails_safe_when_its_client_stopped_during_the_stall(rig):
+def test_a_starved_sim_pauses_its_world_and_fails_safe_when_its_client_stopped_during_the_stall(rig, capsys):
     """The sim process starved for 2 s (twice COM_OF_LOSS_T), its client silent after the stall's first 0.2 s
-    (our agent stops streaming once its telemetry is 0.2 s old). Catching physics up, the sim must fail safe into
-    Hold rather than fly the backlog's newest setpoint open loop through the whole catch-up.
+    (our agent stops streaming once its telemetry is 0.2 s old). The sim does not fly the stall's physics on the
+    last setpoint, open loop: its world pauses for all of the stall but MAX_CATCH_UP_S, as PX4 SITL's lockstep
+    does, and then, with no setpoint coming, it fails safe into Hold COM_OF_LOSS_T later, as PX4 does.
 
-    The sim stamps a setpoint with its physics time when it reads it (docs/PERFORMANCE-HISTORY.md, fifth pass). Stamped
-    with its read time instead (at the stall's end), the failsafe does not fire here, and in saturated
-    32-vehicle launches 10-23 vehicles climbed 2-26 m above their slots (0 with physics time). The price: a
-    client that kept streaming through the stall also trips the failsafe during the catch-up. Each setpoint
-    replayed at its kernel arrival time within the catch-up, faithful to PX4, still let 4 of 32 vehicles climb in
-    one launch of two (not committed)."""
+    History (docs/PERFORMANCE-HISTORY.md, fifth pass; docs/PERFORMANCE.md, sixteenth pass): the sim used to catch
+    the stall up, with its setpoints stamped at their physics read time, which failed safe here during the
+    catch-up but also for a client that streamed all along; stamped with their read time instead, 10-23 of 32
+    vehicles climbed 2-26 m in saturated launches, and replayed at their kernel arrival times, 4 of 32."""
+    from sim.main import MAX_CATCH_UP_S
+
     rig.offboard_hover()
+    z0 = rig.ap.truth.position_m[2]
     rig.stall(2.0, stream_for_s=0.2)
-    rig.run(0.3, stream=False)
+    rig.run(0.05, stream=False)
+    assert rig.ap.paused_s == pytest.approx(2.0 - MAX_CATCH_UP_S, abs=0.1)
+    said = [line for line in capsys.readouterr().err.splitlines() if "its world paused" in line]
+    assert len(said) == 1 and said[0].startswith("formation-sim: vehicle 1: starved of CPU")  # one line
+    assert not rig.ap.commander.failsafe and rig.ap.mode_name == "Offboard"
+    assert rig.ap.truth.position_m[2] == pytest.approx(z0, abs=0.05)  # 0.1 s of physics, not 2 s, on the old setpoint
+    rig.run(1.3, stream=False)  # COM_OF_LOSS_T = 1 s of run time after the last setpoint it read
     assert rig.ap.commander.failsafe
     assert rig.ap.mode_name == "Hold"
+
+
+def test_a_starved_sim_keeps_offboard_for_a_client_that_streamed_through_the_stall(rig):
+    """The same 2 s stall, the client streaming all along (the kernel queues its datagrams): the sim reads them
+    where its world paused and stays in Offboard, hovering where it was. Caught up instead, it tripped the
+    failsafe during the catch-up (the fifth pass's limitation)."""
+    rig.offboard_hover()
+    z0 = rig.ap.truth.position_m[2]
+    rig.stall(2.0, stream_for_s=2.0)
+    rig.run(0.05)
+    assert not rig.ap.commander.failsafe and rig.ap.mode_name == "Offboard"
+    assert rig.ap.truth.position_m[2] == pytest.approx(z0, abs=0.05)  # where it was: 0.15 s of physics since
+    assert rig.ap.paused_s > 1.5
+    rig.run(1.5)  # COM_OF_LOSS_T and more: the stream goes on, and so does Offboard
+    assert not rig.ap.commander.failsafe and rig.ap.mode_name == "Offboard"

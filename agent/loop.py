@@ -235,6 +235,9 @@ class Agent:
         if cmd.cmd == "land":
             if ph not in AIRBORNE:
                 return f"ignored: {ph}"
+            # A virtual leader lands where it is, as a vehicle does, not back at the plan's start: its state stays
+            # continuous for the report's last samples and for any child still following it.
+            self._hold_p = self._virtual_pva(now)[0] if self.link is None else None
             self.start_t = None
             if self.link is not None:
                 self.link.land(now)

@@ -203,6 +203,26 @@ def test_goto_moves_the_virtual_leader_minimum_jerk():
     assert end.p == pytest.approx((2.0, 0.0, 1.0), abs=1e-9) and end.vel == (0.0, 0.0, 0.0)
 
 
+def test_a_virtual_leader_lands_where_the_formation_took_it():
+    """Landing, the virtual leader's state stays where its plan had brought it; it used to jump back to the plan's
+    start, which the report's last formation sample could catch (0.30 m of formation error in a launch of exp1)."""
+    f = Fleet(ids=[1])
+    f.run(0.2)
+    states = []
+    f.hub.taps.append(lambda key, data: key.endswith("/1/state") and states.append(data))
+    f.cmd("start", start_t=f.clock.now() + 0.1)
+    f.run_until(lambda: f.agents[1].phase == "FORMATION", 1.0)
+    f.run(9.0)  # the centre's waypoints ([t, x, y, z]): at (1, 0, 0) from 8 s
+    v = wire.StateValidator()
+    before = v.decode(1, states[-1])
+    assert before.p == pytest.approx((1.0, 0.0, 0.0), abs=1e-6)
+    f.cmd("land")
+    f.run(0.5)
+    after = v.decode(1, states[-1])
+    assert after.phase == "LANDED"
+    assert after.p == pytest.approx(before.p, abs=0.05) and after.vel == (0.0, 0.0, 0.0)
+
+
 def test_late_agent_joins_the_fleet_in_formation():
     f = Fleet(ids=[1, 2])
     f.fly_to_formation(settle_s=2.0)

@@ -105,7 +105,10 @@ def test_host_floor_without_a_compiler_says_so_in_one_line():
                          [(2, "mesh", 1, 1, False, False), (2, "router", 2, 2, True, False),
                           (2, "mesh", 1, 1, False, True)])
 def test_scale_shape(n, topology, sims_per_process, agents_per_process, pin, onboard):
-    r = _run("bench.scale", "--vehicles", str(n), "--rate", "50", "--duration", "1", "--error-s", "0.5",
+    # CPU comes in 10 ms ticks: an onboard agent (~2.5 % of a core) gets ~2.5 of them in a 1 s window, and then
+    # none in about one run of twelve; in 3 s, ~7.5 (none about once in 2,000 runs)
+    duration = "3" if onboard else "1"
+    r = _run("bench.scale", "--vehicles", str(n), "--rate", "50", "--duration", duration, "--error-s", "0.5",
              "--topology", topology, "--sims-per-process", str(sims_per_process),
              "--agents-per-process", str(agents_per_process), *(["--pin-cpus"] if pin else []),
              *(["--onboard-agents"] if onboard else []), timeout=90.0)

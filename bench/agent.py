@@ -354,7 +354,7 @@ def _measure(a) -> dict:
             for key, intake, argv in (("flight", "arrival", None), ("flight_tick", "tick", None),
                                       ("flight_onboard", "tick", onboard)):
                 flight_path = Path(d) / f"{key}8.toml"
-                write(flight_path, 8, rate_hz=50.0, duration_s=600.0, fleet=fleet, state_intake=intake)
+                write(flight_path, 8, rate_hz=50.0, duration_s=600.0, fleet=fleet, comms={"state_intake": intake})
                 res[key] = flight(flight_path, 1.0 if a.quick else a.flight_seconds, argv)
         if a.sections:
             res["tick_sections"] = tick_sections(tick_path, Path(d), 1.0 if a.quick else max(a.flight_seconds, 5.0))

@@ -206,7 +206,8 @@ class _ZenohParents:
 
     def __init__(self, workdir: Path):
         path = workdir / "floor.toml"
-        write(path, 8, rate_hz=1.0 / PERIOD_S, duration_s=600.0, fleet=f"floor{os.getpid()}", state_intake="tick")
+        write(path, 8, rate_hz=1.0 / PERIOD_S, duration_s=600.0, fleet=f"floor{os.getpid()}",
+              comms={"state_intake": "tick"})
         self.sc = load_scenario(path)
         self.parents = [e.parent for e in self.sc.parents(VID)]
         self.endpoint = f"tcp/127.0.0.1:{free_port(socket.SOCK_STREAM)}"

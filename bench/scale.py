@@ -75,7 +75,7 @@ class BenchFleet(MultiProcessFleet):
 
     sim_numba = False  # the sims' inner-loop kernel compiled (sim.kernel, FORMATION_SIM_NUMBA)
     # More variables for the vehicles' processes, not the router (--onboard-agents); the sims have no Zenoh session.
-    agent_env: dict[str, str] = {}
+    vehicle_env: dict[str, str] = {}
 
     def start_processes(self) -> None:
         from launcher.operator import Operator
@@ -89,7 +89,7 @@ class BenchFleet(MultiProcessFleet):
         if self.opts.router:
             self._start_router(py, env)  # at the launcher's ROUTER_NICE
         self.operator = Operator(self.sc.fleet, self.clock, self.sc.network, watch_states=False)
-        self._start_vehicles(py, scen, {**env, **self.agent_env}, clock_args)
+        self._start_vehicles(py, scen, {**env, **self.vehicle_env}, clock_args)
 
 
 def _hist_diff(a: dict | None, b: dict | None) -> dict[int, int]:
@@ -170,7 +170,7 @@ def run(n: int, rate_hz: float, duration_s: float, port_offset: int = 5000, log=
         if onboard_agents:
             from bench.agent_flight import onboard_environment  # here: bench.agent_flight imports this module
 
-            fleet.agent_env = onboard_environment()
+            fleet.vehicle_env = onboard_environment()
         zkey = f"bench/{fleet_name}/zenoh_pair"
         zfile = d / "zenoh_pair.json"
         try:

@@ -17,9 +17,8 @@ def parents_of(i: int) -> list[int]:
 
 
 def scenario(n: int, rate_hz: float = 50.0, duration_s: float = 30.0, virtual: bool = False, fleet: str = "bench",
-             spacing_m: float = 1.5, state_intake: str | None = None, comms: dict | None = None) -> dict:
-    """state_intake: the scenario's `[comms] state_intake` ("arrival" / "tick"); None leaves the default. comms:
-    more `[comms]` keys."""
+             spacing_m: float = 1.5, comms: dict | None = None) -> dict:
+    """comms: the scenario's `[comms]` keys (e.g. {"state_intake": "tick"}); None leaves the defaults."""
     cols = max(1, math.ceil(math.sqrt(n)))
     vehicles, edges = [], []
     for i in range(1, n + 1):
@@ -39,11 +38,8 @@ def scenario(n: int, rate_hz: float = 50.0, duration_s: float = 30.0, virtual: b
         "formation": {"centre": {"type": "static", "position": [0.0, 0.0, 0.0]}},
         "vehicles": vehicles, "edges": edges,
     }
-    comms = dict(comms or {})
-    if state_intake is not None:
-        comms["state_intake"] = state_intake
     if comms:
-        out["comms"] = comms
+        out["comms"] = dict(comms)
     return out
 
 

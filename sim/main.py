@@ -159,7 +159,7 @@ def run_many(aps: list[SimAutopilot], clock, until_s: float | None = None) -> No
         now = clock.now()
         wake = None
         for ap in aps:
-            period = ap.n_pos * ap.dt
+            period = ap.dt_pos
             lag = now - ap.paused_s - ap.t_s
             if lag > MAX_CATCH_UP_S + period:
                 pause_s = math.floor((lag - MAX_CATCH_UP_S) / period) * period

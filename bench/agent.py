@@ -348,14 +348,11 @@ def _measure(a) -> dict:
         res["host_us"] = host_costs(LOOP_SCALE, REPS)
         runs = [startup(path, fleet) for _ in range(a.startup_runs)]
         if a.flight_seconds > 0:
-            env = onboard_environment()
-            onboard = None if not env else ["env", *(f"{k}={v}" for k, v in env.items()), sys.executable, "-m",
-                                            "agent.main"]
-            for key, intake, argv in (("flight", "arrival", None), ("flight_tick", "tick", None),
-                                      ("flight_onboard", "tick", onboard)):
+            for key, intake, env in (("flight", "arrival", None), ("flight_tick", "tick", None),
+                                     ("flight_onboard", "tick", onboard_environment())):
                 flight_path = Path(d) / f"{key}8.toml"
                 write(flight_path, 8, rate_hz=50.0, duration_s=600.0, fleet=fleet, comms={"state_intake": intake})
-                res[key] = flight(flight_path, 1.0 if a.quick else a.flight_seconds, argv)
+                res[key] = flight(flight_path, 1.0 if a.quick else a.flight_seconds, agent_env=env)
         if a.sections:
             res["tick_sections"] = tick_sections(tick_path, Path(d), 1.0 if a.quick else max(a.flight_seconds, 5.0))
     res["startup_to_first_setpoint_s"] = round(statistics.median(r["to_first_setpoint_s"] for r in runs), 3)

@@ -19,6 +19,7 @@ cores; the agent is the only control loop.
 
 from __future__ import annotations
 
+import os
 import subprocess
 import sys
 import threading
@@ -140,9 +141,11 @@ def _wait_for(statuses: dict, pred, timeout_s: float, what: str) -> dict:
                        f"{None if st is None else {k: st.get(k) for k in ('phase', 'mode', 'failsafe', 'degraded')}})")
 
 
-def flight(scenario_path: Path, seconds: float, agent_argv: list[str] | None = None) -> dict:
+def flight(scenario_path: Path, seconds: float, agent_argv: list[str] | None = None,
+           agent_env: dict[str, str] | None = None) -> dict:
     """One run: sim + agent processes, the parents from here; the agent's CPU over `seconds` in formation.
-    agent_argv: how to start the agent instead of `python -m agent.main` (A/B runs of another checkout)."""
+    agent_argv: how to start the agent instead of `python -m agent.main` (A/B runs of another checkout);
+    agent_env: variables added to this process's environment for the agent alone (`onboard_environment()`)."""
     import zenoh
 
     sc = load_scenario(scenario_path)
@@ -160,6 +163,7 @@ def flight(scenario_path: Path, seconds: float, agent_argv: list[str] | None = N
                                  + ["--scenario", str(scenario_path), "--id", str(VID),
                                     "--mavlink", f"udpin:127.0.0.1:{agent_port}"],
                                  stderr=subprocess.DEVNULL, stdout=subprocess.DEVNULL,
+                                 env=None if agent_env is None else {**os.environ, **agent_env},
                                  preexec_fn=dies_with_this_process())
         procs.append(agent)
         with zenoh.open(zenoh_config(sc.network)) as zs, _Parents(zs, sc, parents, clock, sc.control.rate_hz):

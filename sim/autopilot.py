@@ -109,6 +109,12 @@ class SimAutopilot:
         """Physics time (run clock seconds)."""
         return self.t0_s + self.step_index * self.dt
 
+    @property
+    def run_clock_s(self) -> float:
+        """The run clock's time that physics has reached: t_s plus the stalls paused (`paused_s`). Physics time
+        and the run clock are one and the same until the real-time loop pauses a starved world."""
+        return self.t_s + self.paused_s
+
     def advance(self, t_s: float, receive: bool = True) -> None:
         """Handle pending MAVLink input, then simulate up to run time t_s; what that sent leaves as one datagram
         per link (as PX4 sends one loop iteration's messages on a network link).

@@ -30,11 +30,21 @@ from launcher.sequence import Sequencer
 from sim import kernel
 
 
-def run(n: int, duration_s: float, rate_hz: float, use_numba: bool | None = None, workers: int = 1) -> dict:
+def run(n: int, duration_s: float, rate_hz: float, use_numba: bool | None = None, workers: int = 1,
+        aot: bool = False) -> dict:
+    """aot: the kernel module compiled ahead of time (sim.kernel_aot; built first if missing) instead of numba's
+    JIT. Forked workers inherit it."""
     if use_numba is None:
-        use_numba = kernel.numba_wanted(default=True)
+        use_numba = kernel.numba_wanted(default=True) and not aot
     t0 = time.perf_counter()
-    compiled = kernel.enable_numba() if use_numba else kernel.COMPILED
+    if aot:
+        from bench.scale import ensure_aot_kernel
+        from sim import kernel_aot
+
+        ensure_aot_kernel()
+        kernel_aot.enable()
+    elif use_numba:
+        kernel.enable_numba()
     kernel.warm_up()
     load_s = time.perf_counter() - t0
     with tempfile.TemporaryDirectory() as d:
@@ -51,7 +61,7 @@ def run(n: int, duration_s: float, rate_hz: float, use_numba: bool | None = None
         finally:
             fleet.close()
     res = {"vehicles": n, "sim_seconds": round(sim, 2), "wall_seconds": round(wall, 3),
-           "realtime_factor": round(sim / wall, 2), "kernel": "numba" if compiled else "python",
+           "realtime_factor": round(sim / wall, 2), "kernel": kernel.BACKEND,
            "kernel_load_s": round(load_s, 3), "workers": getattr(fleet, "workers", 1)}
     if res["workers"] > 1:  # how evenly the work was split: each worker's rounds, and the coordinator's waits
         res["worker_round_ms"] = [round(1e3 * b / max(1, fleet.rounds), 3) for b in fleet.busy_s]
@@ -65,10 +75,14 @@ def main(argv=None) -> int:
     ap.add_argument("--duration", type=positive(), default=20.0, help="formation phase, s (plus take-off/landing)")
     ap.add_argument("--rate", type=at_least(1.0, float, 1000.0), default=50.0, help="control rate, Hz")
     ap.add_argument("--no-numba", action="store_true", help="plain-Python kernel (default: numba if importable)")
+    ap.add_argument("--aot", action="store_true",
+                    help="the kernel compiled ahead of time (formation-sim --build-kernel) instead of numba's JIT")
     ap.add_argument("--workers", type=at_least(1), default=1, help="processes the vehicles are split over (default 1)")
     ap.add_argument("--json", action="store_true")
     args = ap.parse_args(argv)
-    res = run(args.vehicles, args.duration, args.rate, False if args.no_numba else None, args.workers)
+    if args.aot and args.no_numba:
+        ap.error("--aot and --no-numba: choose one kernel")
+    res = run(args.vehicles, args.duration, args.rate, False if args.no_numba else None, args.workers, args.aot)
     print(json.dumps(res) if args.json else
           f"{res['vehicles']} vehicles: {res['sim_seconds']} s simulated in {res['wall_seconds']} s wall "
           f"= {res['realtime_factor']}x real time ({res['workers']} worker{'s' if res['workers'] > 1 else ''})")

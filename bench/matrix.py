@@ -38,6 +38,9 @@ SCALE = [(4, 100, "mesh", 1, 1), (8, 100, "mesh", 1, 1), (16, 100, "mesh", 1, 1)
 # The same PX4 SITL shape with the agents as the onboard unit runs them (`bench.scale --onboard-agents`), where the
 # default agents saturate the machine (the sixteenth pass); their state age includes the wait for the tick.
 SCALE_ONBOARD = [(16, 100, "mesh", 1, 1), (32, 50, "router", 1, 1)]
+# The same shape with the sims' inner loop compiled ahead of time (`--sim-kernel aot`, the seventeenth pass), with
+# the default agents and the onboard ones.
+SCALE_AOT = [(16, 100, "mesh", 1, 1), (32, 50, "router", 1, 1)]
 SCALE_WINDOW_S = 10.0
 INPROC = [1, 16, 64]
 INPROC_WORKERS = [1, 2]
@@ -80,6 +83,10 @@ def run(out: Path, runs: int, only: set[str], max_n: int = 10**6, pause_s: float
             jobs += [("scale", ["--vehicles", str(n), "--rate", str(hz), "--duration", str(SCALE_WINDOW_S),
                                 "--topology", topo, "--sims-per-process", str(k), "--agents-per-process", str(ka),
                                 "--onboard-agents"], 400.0) for n, hz, topo, k, ka in SCALE_ONBOARD if n <= max_n]
+            jobs += [("scale", ["--vehicles", str(n), "--rate", str(hz), "--duration", str(SCALE_WINDOW_S),
+                                "--topology", topo, "--sims-per-process", str(k), "--agents-per-process", str(ka),
+                                "--sim-kernel", "aot", *extra], 400.0)
+                     for n, hz, topo, k, ka in SCALE_AOT if n <= max_n for extra in ([], ["--onboard-agents"])]
         for bench, args, timeout in jobs:
             # This VM's cores run slower under sustained load (bench.agent's control law: 11.9 us on an idle
             # machine, 15.0 us inside a back-to-back matrix); a pause lets each run start from the same state.
@@ -171,7 +178,8 @@ def report(path: Path, figure: Path | None) -> str:
     for r in ok:
         if r["bench"] == "scale":
             res = r["result"]
-            topo = res.get("topology", "mesh") + (", onboard agents" if res.get("onboard_agents") else "")
+            topo = (res.get("topology", "mesh") + (", onboard agents" if res.get("onboard_agents") else "")
+                    + (f", {res['sim_kernel']} sims" if res.get("sim_kernel", "python") != "python" else ""))
             key = (res["vehicles"], res["rate_hz"], topo, res.get("sims_per_process", 1),
                    res.get("agents_per_process", 1))
             scale.setdefault(key, []).append(res)

@@ -33,6 +33,7 @@ import json
 import os
 import shutil
 import statistics
+import subprocess
 import sys
 import tempfile
 import time
@@ -70,10 +71,32 @@ def rss_mb(pid: int) -> float:
     return 0.0
 
 
+def sims_on_kernel(logs: Path, backend: str) -> int:
+    """Simulated vehicles whose formation-sim announced `backend` ("formation-sim: vehicle N udp ... kernel K", one
+    line per vehicle of the process): what the sims ran, not what they were asked to."""
+    n = 0
+    for f in [*logs.glob("sim-*.log"), *logs.glob("sims-*.log")]:  # "sim-7", or "sims-2-3" for a group
+        n += sum(line.startswith("formation-sim: vehicle ") and line.rstrip().endswith(f" kernel {backend}")
+                 for line in f.read_text(errors="replace").splitlines())
+    return n
+
+
+def ensure_aot_kernel() -> None:
+    """The sims' compiled kernel (sim.kernel_aot) for this sim/kernel.py: built once, in a process of its own, as a
+    user would (`formation-sim --build-kernel`), when the kernel directory has none."""
+    from sim import kernel_aot
+
+    if kernel_aot.load(kernel_aot.kernel_dir()) is not None:
+        return
+    out = subprocess.run([sys.executable, "-m", "sim.main", "--build-kernel"], capture_output=True, text=True)
+    if out.returncode != 0:
+        raise RuntimeError((out.stderr.strip().splitlines() or [f"--build-kernel exit {out.returncode}"])[-1])
+
+
 class BenchFleet(MultiProcessFleet):
     """The launcher's multi-process fleet without the recorder, agents with the latency probe on."""
 
-    sim_numba = False  # the sims' inner-loop kernel compiled (sim.kernel, FORMATION_SIM_NUMBA)
+    sim_kernel = "python"  # what runs the sims' inner loop (sim.kernel: python, numba, aot; FORMATION_SIM_KERNEL)
     # More variables for the vehicles' processes, not the router (--onboard-agents); the sims have no Zenoh session.
     vehicle_env: dict[str, str] = {}
 
@@ -84,7 +107,7 @@ class BenchFleet(MultiProcessFleet):
         scen = str(self.out / "scenario.toml")
         env = {"FORMATION_EPOCH": repr(self.epoch), "FORMATION_SPEED": repr(self.opts.speed),
                "PYTHONUNBUFFERED": "1", "FORMATION_PROBE": "1",
-               "FORMATION_SIM_NUMBA": "1" if self.sim_numba else "0"}
+               "FORMATION_SIM_NUMBA": "0", "FORMATION_SIM_KERNEL": self.sim_kernel}
         clock_args = ["--epoch", repr(self.epoch), "--speed", repr(self.opts.speed)]
         if self.opts.router:
             self._start_router(py, env)  # at the launcher's ROUTER_NICE
@@ -136,16 +159,18 @@ def topology_for(n: int, topology: str = "auto") -> str:
 
 def run(n: int, rate_hz: float, duration_s: float, port_offset: int = 5000, log=None,
         error_s: float = ERROR_S, topology: str = "auto", keep_logs: str | None = None,
-        sim_numba: bool = False, sims_per_process: int = 1, pin_cpus: bool = False,
+        sim_kernel: str = "python", sims_per_process: int = 1, pin_cpus: bool = False,
         agents_per_process: int = 1, onboard_agents: bool = False) -> dict:
     log = log or (lambda msg: None)
     topology = topology_for(n, topology)
-    if sim_numba:
+    if sim_kernel == "numba":
         from sim import kernel
 
         if not kernel.enable_numba():
-            raise RuntimeError("--sim-numba needs numba (pip install -e '.[fast]')")
+            raise RuntimeError("--sim-kernel numba needs numba (pip install -e '.[fast]')")
         kernel.warm_up()  # compiles into numba's on-disk cache once, so N sims only load it
+    elif sim_kernel == "aot":
+        ensure_aot_kernel()
     with tempfile.TemporaryDirectory(prefix="bench-scale-") as d:
         d = Path(d)
         src = d / "gen.toml"
@@ -166,7 +191,7 @@ def run(n: int, rate_hz: float, duration_s: float, port_offset: int = 5000, log=
         plan = FormationPlan(sc)
         sup = Supervisor(out / "logs")
         fleet = BenchFleet(sc, out, opts, sup)
-        fleet.sim_numba = sim_numba
+        fleet.sim_kernel = sim_kernel
         if onboard_agents:
             from bench.agent_flight import onboard_environment  # here: bench.agent_flight imports this module
 
@@ -207,6 +232,7 @@ def run(n: int, rate_hz: float, duration_s: float, port_offset: int = 5000, log=
             rss_a = max(rss_mb(p) for p in agents.values())
             runtime_set = sum(has_environment(p, "ZENOH_RUNTIME") for p in agents.values())
             rss_s = max(rss_mb(p) for p in sims.values())
+            on_kernel = sims_on_kernel(out / "logs", sim_kernel)
             err = _final_error(fleet, sc, plan, start_t, error_s)
             log(f"window done; final formation error {err}")
             problems = fleet.problems()
@@ -267,11 +293,13 @@ def run(n: int, rate_hz: float, duration_s: float, port_offset: int = 5000, log=
                                   "one_way_p99": round(_pct(zlat, 0.99), 1) if zlat else None},
             "formation_error_final_m": None if err is None else round(err, 4),
             "topology": topology,
-            "sim_kernel": "numba" if sim_numba else "python",
+            "sim_kernel": sim_kernel,
             "sims_per_process": sims_per_process, "agents_per_process": agents_per_process, "pin_cpus": pin_cpus,
             # what the agents ran with: their scenario's intake, and how many had the unit's Zenoh runtime
             "onboard_agents": onboard_agents, "agent_state_intake": sc.comms.state_intake,
             "agents_with_zenoh_runtime": runtime_set,
+            # simulated vehicles whose sim process said it runs that kernel (its first stderr lines)
+            "sim_vehicles_on_kernel": on_kernel,
             # agents whose statuses bracket the window (the rate, miss and probe figures are theirs), and processes
             # that exited meanwhile: a run with fewer than N or any exit is not a whole fleet's figure
             "agents_reporting": len(rates), "exited": len(problems), "in_formation": in_formation,
@@ -352,7 +380,11 @@ def main(argv=None) -> int:
     ap.add_argument("--topology", choices=("auto", "mesh", "router"), default="auto",
                     help=f"Zenoh topology: peer mesh, one router, or auto (mesh up to {ROUTER_ABOVE} vehicles)")
     ap.add_argument("--keep-logs", metavar="DIR", help="on a failed run, copy the processes' logs to DIR")
-    ap.add_argument("--sim-numba", action="store_true", help="the sims' inner loop numba-compiled (the 'fast' extra)")
+    ap.add_argument("--sim-kernel", choices=("python", "numba", "aot"), default="python",
+                    help="what runs the sims' inner loop: plain Python, numba's JIT (the 'fast' extra), or the module "
+                    "compiled ahead of time (`formation-sim --build-kernel`; built here first if missing)")
+    ap.add_argument("--sim-numba", action="store_const", const="numba", dest="sim_kernel",
+                    help="the same as --sim-kernel numba")
     ap.add_argument("--sims-per-process", type=at_least(1), default=1, metavar="K",
                     help="K simulated vehicles per formation-sim process (default 1: a sim per vehicle)")
     ap.add_argument("--agents-per-process", type=at_least(1), default=1, metavar="K",
@@ -365,7 +397,7 @@ def main(argv=None) -> int:
     try:
         res = run(a.vehicles, a.rate, a.duration, a.port_offset,
                   log=None if a.json else (lambda m: print(f"[bench.scale] {m}", file=sys.stderr, flush=True)),
-                  error_s=a.error_s, topology=a.topology, keep_logs=a.keep_logs, sim_numba=a.sim_numba,
+                  error_s=a.error_s, topology=a.topology, keep_logs=a.keep_logs, sim_kernel=a.sim_kernel,
                   sims_per_process=a.sims_per_process, pin_cpus=a.pin_cpus,
                   agents_per_process=a.agents_per_process, onboard_agents=a.onboard_agents)
     except LaunchError as e:  # refused before anything started

@@ -148,15 +148,20 @@ def _first_non_finite(agents) -> int | None:
     return None
 
 
-def _worker_main(conn, others, sc, scenario_file, vids, t0, compiled, ppid) -> None:
+def _worker_main(conn, others, sc, scenario_file, vids, t0, backend, ppid) -> None:
     signal.signal(signal.SIGINT, signal.SIG_IGN)
     set_parent_death_signal(signal.SIGKILL)  # when the coordinator dies, even by SIGKILL (pipe EOF covers the rest)
     if os.getppid() != ppid:  # the coordinator died before PDEATHSIG was set
         return
     for c in others:  # inherited ends of the coordinator: close them so that EOF means what it says
         c.close()
-    if compiled and not kernel.COMPILED:  # a spawned (not forked) worker: the same kernel as the coordinator
-        kernel.enable_numba()
+    if backend != kernel.BACKEND:  # a spawned (not forked) worker: the same kernel as the coordinator
+        if backend == "aot":
+            from sim import kernel_aot
+
+            kernel_aot.enable()
+        elif backend == "numba":
+            kernel.enable_numba()
     try:
         shard = _Shard(sc, scenario_file, vids, t0)
     except Exception as exc:
@@ -226,7 +231,7 @@ class WorkerFleet(LockstepIO):
                 ours, theirs = ctx.Pipe()
                 p = ctx.Process(target=_worker_main, name=f"formation-inproc-worker-{w}", daemon=True,
                                 args=(theirs, list(self.conns.values()) + [ours], sc, scenario_file, block, T0_S,
-                                      kernel.COMPILED, os.getpid()))
+                                      kernel.BACKEND, os.getpid()))
                 p.start()
                 theirs.close()
                 self.conns[w] = ours

@@ -339,6 +339,13 @@ class MultiProcessFleet:
 
 
 def run_launch(opts: LaunchOptions) -> int:
+    from sim import kernel_aot
+
+    try:  # the simulators' inner loop (FORMATION_SIM_KERNEL): lockstep runs it here, the sim processes each
+        sim_kernel = kernel_aot.select() if opts.inproc else kernel_aot.check()
+    except kernel_aot.KernelBuildError as exc:
+        print(f"formation: error: {exc}", file=sys.stderr)
+        return 2
     try:
         sc, out = prepare(opts)
     except LaunchError as exc:
@@ -355,7 +362,7 @@ def run_launch(opts: LaunchOptions) -> int:
             return 2
     view = make_view(sc, quiet=opts.quiet)
     view.line(f"run {sc.name} -> {out} ({'in-process lockstep' if opts.inproc else 'multi-process'}, "
-              f"speed {opts.speed:g}x)")
+              f"speed {opts.speed:g}x, sim kernel {sim_kernel})")
     if opts.inproc:
         from launcher.inproc import run_inproc
 

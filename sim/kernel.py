@@ -1,15 +1,18 @@
 """The simulator's inner loop as float-only kernels: physics step, body-rate PID + allocation, attitude loop.
 
-ONE implementation, two ways to run it: plain Python (the default; state in Python lists, which index
-fast from the interpreter) or compiled with numba (`FORMATION_SIM_NUMBA=1` and numba installed; state in
-float64 arrays). `sim.physics.QuadPlant`, `sim.rate_control.RateController` and
+ONE implementation, three ways to run it: plain Python (the default; state in Python lists, which index
+fast from the interpreter), compiled with numba's JIT (`FORMATION_SIM_NUMBA=1` and numba installed; state in
+float64 arrays), or compiled ahead of time into an extension module that needs numpy but not numba at run
+time (`sim.kernel_aot`: `formation-sim --build-kernel` once, then `FORMATION_SIM_KERNEL=aot`; float64
+arrays too). `sim.physics.QuadPlant`, `sim.rate_control.RateController` and
 `sim.attitude_control.AttitudeController` are thin wrappers that keep their state vectors here, and
 `SimAutopilot.advance` runs all physics steps between two outer-loop ticks in one `inner` call.
 
 Why opt-in: numba costs ~100 MB of RSS per process and ~1-2 s of import + cache load (a first compile takes
 10-20 s and is cached under __pycache__); worth it where many vehicles share one process (the lockstep
 `--inproc` mode, which turns it on when numba is importable unless FORMATION_SIM_NUMBA=0), not for one
-real-time `formation-sim` per vehicle (see docs/PERFORMANCE.md).
+real-time `formation-sim` per vehicle (see docs/PERFORMANCE.md): there the ahead-of-time module gives its speed
+without its memory.
 
 State vector of a plant (`xp`) and of a rate controller (`xr`), parameters (`pp`, `pr`, `pa`): index
 constants below. Written in a numba-compatible subset: floats, ints,
@@ -384,14 +387,27 @@ def inner(xp, pp, xr, pr, pa, qw, qx, qy, qz, thrust, yaw_ff, direct, landed, r0
 # ================================================================================================ backends
 
 COMPILED = False
+BACKEND = "python"  # "numba" (enable_numba), "aot" (sim.kernel_aot.enable): what runs the kernels
+
+
+def use_compiled(functions: dict, backend: str) -> None:
+    """Run the kernels named in `functions` on their compiled versions (sim.kernel_aot's module): the vectors made
+    from now on are float64 arrays, as the compiled code takes them."""
+    global COMPILED, BACKEND
+    g = globals()
+    for name, fn in functions.items():
+        if name not in g or not callable(g[name]):
+            raise ValueError(f"sim.kernel has no kernel {name!r}")
+        g[name] = fn
+    COMPILED, BACKEND = True, backend
 
 
 def enable_numba() -> bool:
     """Compile the kernels with numba (cached on disk); False when numba is not importable."""
-    global COMPILED, plant_step, desat_gain, minimize_saturation, allocate_desaturated, _integrate_axis
+    global COMPILED, BACKEND, plant_step, desat_gain, minimize_saturation, allocate_desaturated, _integrate_axis
     global _sat_sign, rate_update, _qmul, _qnorm, _clamp, att_update, inner
     if COMPILED:
-        return True
+        return BACKEND == "numba"
     try:
         import numba
     except ImportError:
@@ -410,7 +426,7 @@ def enable_numba() -> bool:
     rate_update = j(rate_update)
     att_update = j(att_update)
     inner = j(inner)
-    COMPILED = True
+    COMPILED, BACKEND = True, "numba"
     return True
 
 

@@ -20,9 +20,11 @@ import signal
 import sys
 import time
 
+from sim import kernel, kernel_aot
 from sim.autopilot import SimAutopilot
 from sim.clock import clock_from_env
 from sim.config import SimConfigError, load_sim_config
+from sim.kernel_aot import KernelBuildError
 from sim.transport import UdpTransport, parse_host_port
 
 OFFBOARD_BIND_BASE = 14580
@@ -46,9 +48,12 @@ class _Stop(BaseException):
 
 def _parser() -> argparse.ArgumentParser:
     p = _Parser(prog="formation-sim", description="Simulated PX4 multirotor speaking MAVLink over UDP.")
-    p.add_argument("--scenario", required=True, help="scenario TOML file")
-    p.add_argument("--id", required=True, type=int, action="append", help="vehicle id (MAVLink system id); "
+    p.add_argument("--scenario", help="scenario TOML file (required)")
+    p.add_argument("--id", type=int, action="append", help="vehicle id (MAVLink system id, required); "
                    "repeat it to simulate several vehicles in this process")
+    p.add_argument("--build-kernel", action="store_true",
+                   help="compile the inner loop ahead of time for FORMATION_SIM_KERNEL=aot (needs numba and a C "
+                   "compiler; into $FORMATION_KERNEL_DIR or ~/.cache/zenoh-formation/kernel), then exit")
     p.add_argument("--speed", type=float, default=None, help="clock speed factor (env FORMATION_SPEED)")
     p.add_argument("--epoch", type=float, default=None, help="clock epoch, unix s (env FORMATION_EPOCH)")
     p.add_argument("--bind", action="append", default=None,
@@ -72,9 +77,24 @@ def _ports(given: list[str] | None, ids: list[int], base: int, flag: str) -> lis
     return [parse_host_port(hp) for hp in given]
 
 
+def _build_kernel() -> int:
+    directory = kernel_aot.kernel_dir()
+    try:
+        path = kernel_aot.build(directory)
+    except KernelBuildError as exc:
+        return _fail(str(exc))
+    print(path)
+    return 0
+
+
 def main(argv: list[str] | None = None) -> int:
     try:
         args = _parser().parse_args(argv)
+        if args.build_kernel:
+            return _build_kernel()
+        if args.scenario is None or not args.id:
+            raise _UsageError("--scenario and --id are required")
+        kernel_aot.select()
         ids = args.id
         for vid in ids:
             if not 1 <= vid <= 250:
@@ -85,7 +105,7 @@ def main(argv: list[str] | None = None) -> int:
         remotes = _ports(args.remote, ids, OFFBOARD_REMOTE_BASE, "--remote")
         cfgs = [load_sim_config(args.scenario, vid) for vid in ids]
         clock = clock_from_env(args.speed, args.epoch)
-    except (_UsageError, SimConfigError) as exc:
+    except (_UsageError, SimConfigError, KernelBuildError) as exc:
         return _fail(str(exc))
     except ValueError as exc:  # bad --speed / --epoch / HOST:PORT / environment
         return _fail(str(exc))
@@ -120,7 +140,7 @@ def main(argv: list[str] | None = None) -> int:
         signal.signal(signal.SIGTERM, stop)
         for vid, bind, remote in zip(ids, binds, remotes, strict=True):
             print(f"formation-sim: vehicle {vid} udp {bind[0]}:{bind[1]} -> {remote[0]}:{remote[1]}"
-                  f" speed {clock.speed:g}", file=sys.stderr, flush=True)
+                  f" speed {clock.speed:g} kernel {kernel.BACKEND}", file=sys.stderr, flush=True)
         t0_s = clock.now()
         aps = [SimAutopilot(cfg, transport, clock, gcs_transport=gcs, t0_s=t0_s)
                for cfg, (transport, gcs) in zip(cfgs, pairs, strict=True)]
@@ -155,12 +175,12 @@ def run_many(aps: list[SimAutopilot], clock, until_s: float | None = None) -> No
     telemetry the clients steer by arriving only afterwards; with the pause, the clients' setpoints queued in the
     stall are read at the instant where physics stopped, and the vehicle flies on from there."""
     said_s = -math.inf  # run time of the last line about a pause: at most one every PAUSE_NOTE_S
-    while until_s is None or min(ap.t_s + ap.paused_s for ap in aps) < until_s:
+    while until_s is None or min(ap.run_clock_s for ap in aps) < until_s:
         now = clock.now()
         wake = None
         for ap in aps:
             period = ap.dt_pos
-            lag = now - ap.paused_s - ap.t_s
+            lag = now - ap.run_clock_s
             if lag > MAX_CATCH_UP_S + period:
                 pause_s = math.floor((lag - MAX_CATCH_UP_S) / period) * period
                 ap.paused_s += pause_s

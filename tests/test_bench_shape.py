@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import os
 import subprocess
 import sys
 
@@ -11,9 +12,9 @@ import pytest
 ROOT = __import__("pathlib").Path(__file__).resolve().parents[1]
 
 
-def _run(*args: str, timeout: float = 60.0) -> dict:
+def _run(*args: str, timeout: float = 60.0, env: dict[str, str] | None = None) -> dict:
     out = subprocess.run([sys.executable, "-m", *args, "--json"], cwd=ROOT, capture_output=True, text=True,
-                         timeout=timeout)
+                         timeout=timeout, env=env)
     assert out.returncode == 0, out.stderr[-2000:]
     return json.loads(out.stdout.strip().splitlines()[-1])
 
@@ -101,22 +102,26 @@ def test_host_floor_without_a_compiler_says_so_in_one_line():
     assert out.stderr.strip() == "bench.host_floor: no C compiler (cc or gcc) on PATH"
 
 
-@pytest.mark.parametrize("n,topology,sims_per_process,agents_per_process,pin,onboard",
-                         [(2, "mesh", 1, 1, False, False), (2, "router", 2, 2, True, False),
-                          (2, "mesh", 1, 1, False, True)])
-def test_scale_shape(n, topology, sims_per_process, agents_per_process, pin, onboard):
+@pytest.mark.parametrize("n,topology,sims_per_process,agents_per_process,pin,onboard,sim_kernel",
+                         [(2, "mesh", 1, 1, False, False, "python"), (2, "router", 2, 2, True, False, "python"),
+                          (2, "mesh", 1, 1, False, True, "python"), (2, "mesh", 2, 1, False, False, "aot")])
+def test_scale_shape(n, topology, sims_per_process, agents_per_process, pin, onboard, sim_kernel, tmp_path):
     # CPU comes in 10 ms ticks: an onboard agent (~2.5 % of a core) gets ~2.5 of them in a 1 s window, and then
     # none in about one run of twelve; in 3 s, ~7.5 (none about once in 2,000 runs)
     duration = "3" if onboard else "1"
+    # --sim-kernel aot builds the compiled kernel first when it is not there: here, into this test's directory
     r = _run("bench.scale", "--vehicles", str(n), "--rate", "50", "--duration", duration, "--error-s", "0.5",
              "--topology", topology, "--sims-per-process", str(sims_per_process),
              "--agents-per-process", str(agents_per_process), *(["--pin-cpus"] if pin else []),
-             *(["--onboard-agents"] if onboard else []), timeout=90.0)
+             *(["--onboard-agents"] if onboard else []), "--sim-kernel", sim_kernel, timeout=150.0,
+             env={**os.environ, "FORMATION_KERNEL_DIR": str(tmp_path)})
+    assert r["sim_kernel"] == sim_kernel and r["sim_vehicles_on_kernel"] == n  # what the sims said they ran
     assert set(r) == {"vehicles", "rate_hz", "duration_s", "achieved_rate_hz", "deadline_miss_fraction",
                       "state_age_ms", "e2e_latency_ms", "cpu_percent", "rss_mb", "zenoh_baseline_us",
                       "formation_error_final_m", "topology", "router_cpu_percent", "sim_kernel",
                       "sims_per_process", "agents_per_process", "agents_reporting", "exited", "pin_cpus",
-                      "in_formation", "onboard_agents", "agent_state_intake", "agents_with_zenoh_runtime"}
+                      "in_formation", "onboard_agents", "agent_state_intake", "agents_with_zenoh_runtime",
+                      "sim_vehicles_on_kernel"}
     # --onboard-agents reached the agents: the tick intake in their scenario, the runtime in their environment
     assert r["onboard_agents"] == onboard and r["agent_state_intake"] == ("tick" if onboard else "arrival")
     assert r["agents_with_zenoh_runtime"] == (n if onboard else 0)

@@ -1,0 +1,177 @@
+"""The inner-loop kernels of `sim.kernel`, compiled ahead of time into a small extension module.
+
+    formation-sim --build-kernel     # once per machine and per version of sim/kernel.py
+    formation launch ...             # the sims (and --inproc) then run on it; FORMATION_SIM_KERNEL says otherwise
+
+numba's JIT (`FORMATION_SIM_NUMBA=1`) makes a real-time sim's inner loop ~2x cheaper but loads numba and LLVM
+into every sim process: ~164 MB of RSS instead of 27 MB and a second of start-up each, which is why it stays
+off for one `formation-sim` per vehicle. The same functions compiled ahead of time by numba's `pycc` are a
+plain CPython extension: a sim process then imports it and numpy, not numba, and starts with the kernel ready.
+It is still ONE implementation: the module is built from `sim.kernel`'s own functions, and its name carries a
+hash of that file, so a changed kernel never loads a module built from an older one (it asks for a rebuild).
+
+Building needs numba (the `fast` extra) and a C compiler; running needs only numpy. The module goes to
+`$FORMATION_KERNEL_DIR`, or `$XDG_CACHE_HOME/zenoh-formation/kernel` (`~/.cache/...`).
+"""
+
+from __future__ import annotations
+
+import hashlib
+import importlib.machinery
+import importlib.util
+import os
+import sys
+import tempfile
+from pathlib import Path
+
+from sim import kernel
+
+# The kernels that Python calls (sim.physics, sim.rate_control, sim.attitude_control, SimAutopilot._advance),
+# with their numba signatures: state and parameter vectors are C-contiguous float64 arrays.
+_V = "f8[::1]"
+EXPORTS = {
+    "inner": f"Tuple((i8, f8, f8, f8))({_V}, {_V}, {_V}, {_V}, {_V}, f8, f8, f8, f8, f8, f8, b1, b1, f8, f8, f8, "
+             "i8, i8, i8, f8)",
+    "plant_step": f"void({_V}, {_V}, f8, f8, f8, f8, f8)",
+    "rate_update": f"UniTuple(f8, 4)({_V}, {_V}, f8, f8, f8, f8, f8, f8, f8, b1)",
+    "att_update": f"UniTuple(f8, 3)({_V}, f8, f8, f8, f8, f8, f8, f8, f8, f8)",
+    "allocate_desaturated": "UniTuple(f8, 4)(f8, f8, f8, f8)",
+}
+# Called by the exported ones only: compiled into the module with them, not exported.
+_CALLEES = ("desat_gain", "minimize_saturation", "_integrate_axis", "_sat_sign", "_qmul", "_qnorm", "_clamp")
+
+
+class KernelBuildError(RuntimeError):
+    """The module cannot be built here (no numba, no C compiler): a one-line reason."""
+
+
+def module_name() -> str:
+    """`_formation_kernel_<hash>`: the hash of sim/kernel.py's source and of EXPORTS, the module's identity."""
+    h = hashlib.sha256(Path(kernel.__file__).read_bytes())
+    h.update(repr(sorted(EXPORTS.items())).encode())
+    return f"_formation_kernel_{h.hexdigest()[:16]}"
+
+
+def kernel_dir(env: dict[str, str] | None = None) -> Path:
+    env = os.environ if env is None else env
+    if env.get("FORMATION_KERNEL_DIR"):
+        return Path(env["FORMATION_KERNEL_DIR"])
+    cache = Path(env["XDG_CACHE_HOME"]) if env.get("XDG_CACHE_HOME") else Path.home() / ".cache"
+    return cache / "zenoh-formation" / "kernel"
+
+
+def module_path(directory: Path) -> Path:
+    suffix = importlib.machinery.EXTENSION_SUFFIXES[0]  # .cpython-311-x86_64-linux-gnu.so
+    return directory / f"{module_name()}{suffix}"
+
+
+def build(directory: Path) -> Path:
+    """Compile the kernels into `directory` (created if needed) and return the module's path. Run in a process of
+    its own (`formation-sim --build-kernel`): it rebinds `sim.kernel`'s functions to numba dispatchers to compile
+    them, which no sim process should do."""
+    try:
+        import numba
+        from numba.pycc import CC
+    except ImportError:
+        raise KernelBuildError("building the compiled kernel needs numba: pip install -e '.[fast]'") from None
+    g = vars(kernel)
+    originals = {name: g[name] for name in (*EXPORTS, *_CALLEES)}
+    try:
+        directory.mkdir(parents=True, exist_ok=True)
+    except OSError as exc:
+        raise KernelBuildError(f"cannot create {directory}: {exc.strerror or exc}") from None
+    # pycc and its compiler checks write scratch files through tempfile: into a directory removed afterwards.
+    with tempfile.TemporaryDirectory(prefix="formation-kernel-build-") as scratch:
+        saved, tempfile.tempdir = tempfile.tempdir, scratch
+        try:
+            # Callees first, as numba resolves a function's globals when it compiles it (as kernel.enable_numba).
+            for name in (*_CALLEES, "plant_step", "rate_update", "att_update", "allocate_desaturated"):
+                g[name] = numba.njit(originals[name])
+            cc = CC(module_name())
+            cc.output_dir = str(directory)
+            cc.verbose = False
+            for name, signature in EXPORTS.items():
+                cc.export(name, signature)(originals[name])
+            cc.compile()
+        except Exception as exc:  # distutils / setuptools compiler errors, a missing cc: one line for the user
+            detail = str(exc).strip().splitlines()
+            raise KernelBuildError(f"compiling the kernel failed (a C compiler is needed): "
+                                   f"{detail[-1] if detail else type(exc).__name__}") from None
+        finally:
+            tempfile.tempdir = saved
+            g.update(originals)
+    path = module_path(directory)
+    if not path.exists():
+        raise KernelBuildError(f"the compiler wrote no {path.name} in {directory}")
+    return path
+
+
+def load(directory: Path):
+    """The compiled module built from this sim/kernel.py, or None when there is none in `directory`."""
+    path = module_path(directory)
+    if not path.exists():
+        return None
+    name = module_name()
+    if name in sys.modules:
+        return sys.modules[name]
+    spec = importlib.util.spec_from_file_location(name, path)
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    sys.modules[name] = module
+    return module
+
+
+def enable(directory: Path | None = None) -> Path:
+    """Run `sim.kernel` on the compiled module from `directory` (default `kernel_dir()`); returns its path.
+    Raises KernelBuildError with a one-line reason when it is not there. Call it before any vehicle is built: the
+    vectors of the vehicles built afterwards are float64 arrays."""
+    directory = kernel_dir() if directory is None else directory
+    module = load(directory)
+    if module is None:
+        raise KernelBuildError(f"no compiled kernel for this sim/kernel.py in {directory}: build it with "
+                               "`formation-sim --build-kernel` (numba and a C compiler needed once)")
+    kernel.use_compiled({name: getattr(module, name) for name in EXPORTS}, "aot")
+    return module_path(directory)
+
+
+KERNELS = ("auto", "python", "numba", "aot")
+
+
+def check(env: dict[str, str] | None = None) -> str:
+    """The kernel that FORMATION_SIM_KERNEL asks for, resolved and checked without loading anything: "auto" (the
+    default) is the compiled module when it is built for this sim/kernel.py, plain Python otherwise; "python";
+    "numba", numba's JIT (as FORMATION_SIM_NUMBA=1); "aot", the module, which must be there. A kernel asked for and
+    not available raises KernelBuildError (one line): never a silent fallback."""
+    env = os.environ if env is None else env
+    want = env.get("FORMATION_SIM_KERNEL", "").strip().lower() or "auto"
+    if want not in KERNELS:
+        raise KernelBuildError(f"FORMATION_SIM_KERNEL must be one of {', '.join(KERNELS)}, got {want!r}")
+    if kernel.BACKEND == "numba":  # FORMATION_SIM_NUMBA=1 compiled it when sim.kernel was imported
+        if want not in ("auto", "numba"):
+            raise KernelBuildError(f"FORMATION_SIM_KERNEL={want} and FORMATION_SIM_NUMBA=1: set one of them")
+        return "numba"
+    if want == "numba":
+        import importlib.util as iu
+
+        if iu.find_spec("numba") is None:
+            raise KernelBuildError("FORMATION_SIM_KERNEL=numba needs numba: pip install -e '.[fast]'")
+        return "numba"
+    directory = kernel_dir(env)
+    built = module_path(directory).exists()
+    if want == "aot" and not built:
+        raise KernelBuildError(f"no compiled kernel for this sim/kernel.py in {directory}: build it with "
+                               "`formation-sim --build-kernel` (numba and a C compiler needed once)")
+    if want == "auto":
+        return "aot" if built else "python"
+    return want
+
+
+def select(env: dict[str, str] | None = None) -> str:
+    """Run `sim.kernel` on the kernel that `check` resolves (call it before any vehicle is built); returns it."""
+    env = os.environ if env is None else env
+    backend = check(env)
+    if backend == "aot" and kernel.BACKEND != "aot":
+        enable(kernel_dir(env))
+    elif backend == "numba" and kernel.BACKEND != "numba":
+        kernel.enable_numba()
+    return kernel.BACKEND

@@ -113,7 +113,7 @@ def _drain(q: deque) -> list:
     """Everything in q, oldest first. Safe against a Zenoh thread appending meanwhile: popleft is atomic, and the
     control loop is a deque's only consumer, so what `while q` saw is still there to pop. Most of these deques are
     empty at most ticks, and asking is cheaper than ending on IndexError: after a tick's sleep, six empty drains
-    took ~29 us of CPU asked and ~53 us raised (docs/PERFORMANCE.md, the thirteenth pass)."""
+    took ~29 us of CPU asked and ~53 us raised (docs/PERFORMANCE-HISTORY.md, the thirteenth pass)."""
     out = []
     while q:
         out.append(q.popleft())

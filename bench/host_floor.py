@@ -19,7 +19,7 @@ thirteenth pass could not find a way of waiting that kept it warm. The C arms ar
 go under: the price of waking and of the kernel's part of the I/O. The difference between the two languages' I/O
 arms is the interpreter's share of that I/O. The Zenoh arm is the floor of a Python agent with a Zenoh session:
 what the agent's code adds to it is the tick's own work. The rest of a real agent's CPU is its tick's own work
-(docs/PERFORMANCE.md, "What the fourteenth pass measured and changed"). It needs a C compiler (`cc`); without
+(docs/PERFORMANCE-HISTORY.md, "What the fourteenth pass measured and changed"). It needs a C compiler (`cc`); without
 one it exits 2.
 """
 

@@ -333,7 +333,7 @@ def test_a_starved_sim_pauses_its_world_and_fails_safe_when_its_client_stopped_d
     last setpoint, open loop: its world pauses for all of the stall but MAX_CATCH_UP_S, as PX4 SITL's lockstep
     does, and then, with no setpoint coming, it fails safe into Hold COM_OF_LOSS_T later, as PX4 does.
 
-    History (docs/PERFORMANCE-HISTORY.md, fifth pass; docs/PERFORMANCE.md, sixteenth pass): the sim used to catch
+    History (docs/PERFORMANCE-HISTORY.md, the fifth and sixteenth passes): the sim used to catch
     the stall up, with its setpoints stamped at their physics read time, which failed safe here during the
     catch-up but also for a client that streamed all along; stamped with their read time instead, 10-23 of 32
     vehicles climbed 2-26 m in saturated launches, and replayed at their kernel arrival times, 4 of 32."""

@@ -8,11 +8,11 @@ arrays too). `sim.physics.QuadPlant`, `sim.rate_control.RateController` and
 `sim.attitude_control.AttitudeController` are thin wrappers that keep their state vectors here, and
 `SimAutopilot.advance` runs all physics steps between two outer-loop ticks in one `inner` call.
 
-Why opt-in: numba costs ~100 MB of RSS per process and ~1-2 s of import + cache load (a first compile takes
-10-20 s and is cached under __pycache__); worth it where many vehicles share one process (the lockstep
-`--inproc` mode, which turns it on when numba is importable unless FORMATION_SIM_NUMBA=0), not for one
-real-time `formation-sim` per vehicle (see docs/PERFORMANCE.md): there the ahead-of-time module gives its speed
-without its memory.
+Why the JIT is opt-in: numba costs ~100 MB of RSS per process and ~1-2 s of import + cache load (a first compile
+takes 10-20 s and is cached under __pycache__); worth it where many vehicles share one process (`bench.inproc`
+turns it on when numba is importable unless FORMATION_SIM_NUMBA=0), not for one real-time `formation-sim` per
+vehicle (see docs/PERFORMANCE.md). The ahead-of-time module has its speed without its memory, and runs by default
+once built (`FORMATION_SIM_KERNEL=auto`, in the sims and in `formation launch --inproc`).
 
 State vector of a plant (`xp`) and of a rate controller (`xr`), parameters (`pp`, `pr`, `pa`): index
 constants below. Written in a numba-compatible subset: floats, ints,

@@ -8,7 +8,7 @@ into every sim process: ~164 MB of RSS instead of 27 MB and a second of start-up
 off for one `formation-sim` per vehicle. The same functions compiled ahead of time by numba's `pycc` are a
 plain CPython extension: a sim process then imports it and numpy, not numba, and starts with the kernel ready.
 It is still ONE implementation: the module is built from `sim.kernel`'s own functions, and its name carries a
-hash of that file, so a changed kernel never loads a module built from an older one (it asks for a rebuild).
+hash of that file (and of the numpy release), so a changed kernel never loads a module built from an older one.
 
 Building needs numba (the `fast` extra) and a C compiler; running needs only numpy. The module goes to
 `$FORMATION_KERNEL_DIR`, or `$XDG_CACHE_HOME/zenoh-formation/kernel` (`~/.cache/...`).
@@ -46,9 +46,13 @@ class KernelBuildError(RuntimeError):
 
 
 def module_name() -> str:
-    """`_formation_kernel_<hash>`: the hash of sim/kernel.py's source and of EXPORTS, the module's identity."""
+    """`_formation_kernel_<hash>`: the module's identity, a hash of sim/kernel.py's source, of EXPORTS and of the
+    numpy release it is built against (its C API: a module built for another numpy may not load)."""
+    import numpy
+
     h = hashlib.sha256(Path(kernel.__file__).read_bytes())
     h.update(repr(sorted(EXPORTS.items())).encode())
+    h.update(".".join(numpy.__version__.split(".")[:2]).encode())
     return f"_formation_kernel_{h.hexdigest()[:16]}"
 
 
@@ -94,9 +98,10 @@ def build(directory: Path) -> Path:
                 cc.export(name, signature)(originals[name])
             cc.compile()
         except Exception as exc:  # distutils / setuptools compiler errors, a missing cc: one line for the user
-            detail = str(exc).strip().splitlines()
-            raise KernelBuildError(f"compiling the kernel failed (a C compiler is needed): "
-                                   f"{detail[-1] if detail else type(exc).__name__}") from None
+            # The first line says what failed; numba's advice for conda users after it is left out.
+            detail = (str(exc).strip().splitlines() or [type(exc).__name__])[0].split(" If using conda")[0]
+            raise KernelBuildError(f"compiling the kernel failed (it needs a C compiler and Python's headers): "
+                                   f"{detail}") from None
         finally:
             tempfile.tempdir = saved
             g.update(originals)
@@ -115,8 +120,13 @@ def load(directory: Path):
     if name in sys.modules:
         return sys.modules[name]
     spec = importlib.util.spec_from_file_location(name, path)
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
+    try:
+        module = importlib.util.module_from_spec(spec)  # an extension module is opened (dlopen) here
+        spec.loader.exec_module(module)
+    except Exception as exc:  # a damaged file, a foreign build: say so, and how to mend it, in one line
+        detail = (str(exc).strip().splitlines() or [type(exc).__name__])[0]
+        raise KernelBuildError(f"the compiled kernel {path} does not load ({detail}): rebuild it with "
+                               "`formation-sim --build-kernel`") from None
     sys.modules[name] = module
     return module
 
@@ -157,7 +167,7 @@ def check(env: dict[str, str] | None = None) -> str:
             raise KernelBuildError("FORMATION_SIM_KERNEL=numba needs numba: pip install -e '.[fast]'")
         return "numba"
     directory = kernel_dir(env)
-    built = module_path(directory).exists()
+    built = load(directory) is not None  # loaded, not just there: a module that cannot load is an error here
     if want == "aot" and not built:
         raise KernelBuildError(f"no compiled kernel for this sim/kernel.py in {directory}: build it with "
                                "`formation-sim --build-kernel` (numba and a C compiler needed once)")

@@ -168,7 +168,12 @@ def test_asked_for_and_missing_or_stale_the_compiled_kernel_is_one_line_and_exit
     for f in built.iterdir():
         (stale / f.name.replace(kernel_aot.module_name(), "_formation_kernel_0123456789abcdef")).write_bytes(
             f.read_bytes())
+    # A file of this module's name that is not a module (a damaged copy): it does not load, whichever asks.
+    damaged = tmp_path / "damaged"
+    damaged.mkdir()
+    (damaged / kernel_aot.module_path(built).name).write_bytes(b"not an ELF file")
     cases = [(empty, "aot", "--build-kernel"), (stale, "aot", "--build-kernel"),
+             (damaged, "aot", "does not load"), (damaged, "auto", "does not load"),
              (built, "fortran", "FORMATION_SIM_KERNEL must be one of auto, python, numba, aot")]
     for directory, want, needle in cases:
         r = subprocess.run(argv, env=_env(directory, FORMATION_SIM_KERNEL=want), capture_output=True, text=True,
@@ -193,6 +198,14 @@ def test_a_kernel_directory_that_cannot_be_made_is_one_line_and_exit_2(tmp_path:
                        capture_output=True, text=True, timeout=60)
     lines = r.stderr.strip().splitlines()
     assert r.returncode == 2 and len(lines) == 1 and f"cannot create {blocker / 'kernel'}" in lines[0], r.stderr
+
+
+def test_without_a_c_compiler_the_build_is_one_line_and_exit_2(tmp_path: Path):
+    r = subprocess.run([sys.executable, "-m", "sim.main", "--build-kernel"],
+                       env=_env(tmp_path / "kernel", CC="/nonexistent/cc"), capture_output=True, text=True, timeout=120)
+    lines = r.stderr.strip().splitlines()
+    assert r.returncode == 2 and len(lines) == 1 and "compiling the kernel failed" in lines[0], r.stderr
+    assert "without the compiler" in lines[0] and not list((tmp_path / "kernel").glob("*.so"))
 
 
 def test_without_numba_the_build_is_one_line_and_exit_2(tmp_path: Path):

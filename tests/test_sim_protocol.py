@@ -290,8 +290,10 @@ class _RealTimeRig:
             run_many([self.ap], self.clock, until_s=min(end, self.clock.now() + 0.02))
             self.client.poll()
 
-    def stall(self, seconds: float, stream_for_s: float) -> None:
-        """The sim does not run for `seconds`; the client streams for the first `stream_for_s` of them."""
+    def stall(self, seconds: float, stream_for_s: float) -> float:
+        """The sim does not run for `seconds`; the client streams for the first `stream_for_s` of them. Returns how
+        far the run clock got ahead of the sim's physics meanwhile (run s): `seconds` and what a loaded machine
+        adds to the sleep and to the last burst of `run`."""
         import threading
 
         stop_t = self.clock.now() + stream_for_s
@@ -305,6 +307,7 @@ class _RealTimeRig:
         th.start()
         time.sleep(seconds / SPEED)
         th.join()
+        return self.clock.now() - self.ap.run_clock_s
 
     def offboard_hover(self) -> None:
         self.client.command(ARM, 1)
@@ -341,9 +344,12 @@ def test_a_starved_sim_pauses_its_world_and_fails_safe_when_its_client_stopped_d
 
     rig.offboard_hover()
     z0 = rig.ap.truth.position_m[2]
-    rig.stall(2.0, stream_for_s=0.2)
+    lag_s = rig.stall(2.0, stream_for_s=0.2)
     rig.run(0.05, stream=False)
-    assert rig.ap.paused_s == pytest.approx(2.0 - MAX_CATCH_UP_S, abs=0.1)
+    # The pause is the lag beyond MAX_CATCH_UP_S in whole outer periods (the lag is read again, a little later, by
+    # the loop's first wake-up after the stall).
+    assert 2.0 <= lag_s < 3.0
+    assert lag_s - MAX_CATCH_UP_S - rig.ap.dt_pos - 1e-9 <= rig.ap.paused_s <= lag_s - MAX_CATCH_UP_S + 0.1
     said = [line for line in capsys.readouterr().err.splitlines() if "its world paused" in line]
     assert len(said) == 1 and said[0].startswith("formation-sim: vehicle 1: starved of CPU")  # one line
     assert not rig.ap.commander.failsafe and rig.ap.mode_name == "Offboard"

@@ -267,7 +267,8 @@ def _figure(scale: dict, path: Path) -> None:
         # one curve per rate: the router rows where the matrix has both (16 at 100 Hz), the mesh otherwise
         best = {}
         for (n, h, topo, k, ka), r in scale.items():
-            if h == hz and k == 1 and ka == 1 and (n not in best or topo == "router"):
+            # the default agents and plain sims only: the onboard agents' and the compiled sims' rows are marked apart
+            if h == hz and k == 1 and ka == 1 and topo in ("mesh", "router") and (n not in best or topo == "router"):
                 best[n] = r
         ns = sorted(best)
         if not ns:
@@ -292,6 +293,13 @@ def _figure(scale: dict, path: Path) -> None:
                     label="total, several vehicles per process" if i == 0 else None)
         ax1.annotate(f"{k}/sim {ka}/agent, {hz:g} Hz", (n, _med(r, "cpu_percent", "total")), fontsize=6,
                      xytext=(4, -8), textcoords="offset points")
+    variants = sorted((key, r) for key, r in scale.items() if key[3] == 1 and key[4] == 1 and "," in key[2])
+    for i, ((n, hz, topo, _k, _ka), r) in enumerate(variants):  # onboard agents, compiled sims: one sim each
+        ax1.scatter([n], [_med(r, "cpu_percent", "total")], marker="^", s=50, zorder=3,
+                    color="tab:blue" if hz == 100.0 else "tab:red" if hz == 50.0 else "tab:green",
+                    label="total, onboard agents or compiled sims" if i == 0 else None)
+        ax1.annotate(topo.split(", ", 1)[1] + f", {hz:g} Hz", (n, _med(r, "cpu_percent", "total")), fontsize=6,
+                     xytext=(4, 2), textcoords="offset points")
     ax1.axhline(200, color="grey", lw=0.8)
     ax1.set_xlabel("vehicles N (N agents + N sims)")
     ax1.set_ylabel("CPU, % of one core (2 cores = 200 %)")

@@ -139,3 +139,26 @@ def test_scale_shape(n, topology, sims_per_process, agents_per_process, pin, onb
     assert set(r["rss_mb"]) == {"agent_max", "sim_max"}
     assert set(r["zenoh_baseline_us"]) == {"one_way_p50", "one_way_p99"}
     assert r["vehicles"] == n and r["achieved_rate_hz"]["min"] > 0
+
+
+def test_matrix_report_keys_onboard_agents_and_compiled_sims_apart(tmp_path, capsys):
+    """Rows of this pass's matrix: the default agents on plain sims, the onboard agents, and (a copy marked so)
+    compiled sims are three rows of the table, never one median; the figure draws them apart."""
+    from bench import matrix
+
+    rows = [json.loads(line) for line in (ROOT / "bench/results/perf-session17-matrix.jsonl").read_text().splitlines()]
+    scale16 = [r for r in rows if r["bench"] == "scale" and r["result"]["vehicles"] == 16
+               and r["result"]["rate_hz"] == 100.0 and r["result"]["topology"] == "mesh"
+               and r["result"]["sims_per_process"] == 1]
+    plain = next(r for r in scale16 if not r["result"]["onboard_agents"])
+    onboard = next(r for r in scale16 if r["result"]["onboard_agents"])
+    aot = json.loads(json.dumps(plain))
+    aot["result"]["sim_kernel"] = "aot"
+    aot["result"]["cpu_percent"]["total"] = 123.4
+    f = tmp_path / "rows.jsonl"
+    f.write_text("".join(json.dumps(r) + "\n" for r in (plain, onboard, aot)))
+    fig = tmp_path / "fig.png"
+    assert matrix.main(["report", str(f), "--figure", str(fig)]) == 0
+    table = [line for line in capsys.readouterr().out.splitlines() if line.startswith("| 16 | 100 |")]
+    assert [line.split(" | ")[2] for line in table] == ["mesh", "mesh, aot sims", "mesh, onboard agents"]
+    assert "/ 123.4 |" in table[1] and fig.stat().st_size > 10_000

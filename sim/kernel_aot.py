@@ -18,6 +18,7 @@ from __future__ import annotations
 
 import hashlib
 import importlib.machinery
+import importlib.metadata
 import importlib.util
 import os
 import sys
@@ -48,11 +49,11 @@ class KernelBuildError(RuntimeError):
 def module_name() -> str:
     """`_formation_kernel_<hash>`: the module's identity, a hash of sim/kernel.py's source, of EXPORTS and of the
     numpy release it is built against (its C API: a module built for another numpy may not load)."""
-    import numpy
-
+    # From numpy's installed metadata, not an import of numpy: a sim on the plain kernel never loads it (~12 MB).
+    numpy_release = ".".join(importlib.metadata.version("numpy").split(".")[:2])
     h = hashlib.sha256(Path(kernel.__file__).read_bytes())
     h.update(repr(sorted(EXPORTS.items())).encode())
-    h.update(".".join(numpy.__version__.split(".")[:2]).encode())
+    h.update(numpy_release.encode())
     return f"_formation_kernel_{h.hexdigest()[:16]}"
 
 
@@ -166,8 +167,12 @@ def check(env: dict[str, str] | None = None) -> str:
         if iu.find_spec("numba") is None:
             raise KernelBuildError("FORMATION_SIM_KERNEL=numba needs numba: pip install -e '.[fast]'")
         return "numba"
+    if want == "python":
+        return "python"
     directory = kernel_dir(env)
-    built = load(directory) is not None  # loaded, not just there: a module that cannot load is an error here
+    # Loaded, not just there (a module that cannot load is an error here), and only when it is there: a plain
+    # kernel must not pay for numpy.
+    built = module_path(directory).exists() and load(directory) is not None
     if want == "aot" and not built:
         raise KernelBuildError(f"no compiled kernel for this sim/kernel.py in {directory}: build it with "
                                "`formation-sim --build-kernel` (numba and a C compiler needed once)")

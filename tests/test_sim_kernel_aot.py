@@ -135,10 +135,12 @@ def test_a_formation_sim_on_the_compiled_kernel_takes_off_without_numba_in_its_m
     assert "kernel aot" in err, err
 
 
-def _first_line(argv: list[str], env: dict[str, str]) -> str:
+def _first_line(argv: list[str], env: dict[str, str]) -> tuple[str, bool]:
+    """A sim's first stderr line (the kernel is chosen before it) and whether numpy is mapped into it then."""
     proc = subprocess.Popen(argv, env=env, stderr=subprocess.PIPE, text=True)
     try:
-        return proc.stderr.readline()
+        line = proc.stderr.readline()
+        return line.rstrip(), "numpy" in Path(f"/proc/{proc.pid}/maps").read_text()
     finally:
         proc.terminate()
         proc.communicate(timeout=5.0)
@@ -150,9 +152,12 @@ def test_by_default_a_sim_runs_the_compiled_kernel_when_it_is_built_and_python_o
     scen.write_text(SCENARIO)
     argv = [sys.executable, "-m", "sim.main", "--scenario", str(scen), "--id", "1",
             "--bind", f"127.0.0.1:{free_udp_port()}", "--remote", f"127.0.0.1:{free_udp_port()}"]
-    assert _first_line(argv, _env(built)).rstrip().endswith("kernel aot")
-    assert _first_line(argv, _env(tmp_path)).rstrip().endswith("kernel python")  # nothing built there
-    assert _first_line(argv, _env(built, FORMATION_SIM_KERNEL="python")).rstrip().endswith("kernel python")
+    line, numpy_mapped = _first_line(argv, _env(built))
+    assert line.endswith("kernel aot") and numpy_mapped
+    # Nothing built there, or plain Python asked for: the plain kernel, and numpy is never loaded (~12 MB).
+    for env in (_env(tmp_path), _env(built, FORMATION_SIM_KERNEL="python")):
+        line, numpy_mapped = _first_line(argv, env)
+        assert line.endswith("kernel python") and not numpy_mapped, line
 
 
 def test_asked_for_and_missing_or_stale_the_compiled_kernel_is_one_line_and_exit_2(built: Path, tmp_path: Path):

@@ -149,10 +149,11 @@ KERNELS = ("auto", "python", "numba", "aot")
 
 
 def check(env: dict[str, str] | None = None) -> str:
-    """The kernel that FORMATION_SIM_KERNEL asks for, resolved and checked without loading anything: "auto" (the
-    default) is the compiled module when it is built for this sim/kernel.py, plain Python otherwise; "python";
-    "numba", numba's JIT (as FORMATION_SIM_NUMBA=1); "aot", the module, which must be there. A kernel asked for and
-    not available raises KernelBuildError (one line): never a silent fallback."""
+    """The kernel that FORMATION_SIM_KERNEL asks for, resolved and checked: "auto" (the default) is the compiled
+    module when it is built for this sim/kernel.py, plain Python otherwise; "python"; "numba", numba's JIT (as
+    FORMATION_SIM_NUMBA=1); "aot", the module, which must be there. The module, when its file is there, is loaded
+    (not yet run: `select` does that), so that one which cannot load is an error here; for "python" nothing is.
+    A kernel asked for and not available raises KernelBuildError (one line): never a silent fallback."""
     env = os.environ if env is None else env
     want = env.get("FORMATION_SIM_KERNEL", "").strip().lower() or "auto"
     if want not in KERNELS:
@@ -162,9 +163,7 @@ def check(env: dict[str, str] | None = None) -> str:
             raise KernelBuildError(f"FORMATION_SIM_KERNEL={want} and FORMATION_SIM_NUMBA=1: set one of them")
         return "numba"
     if want == "numba":
-        import importlib.util as iu
-
-        if iu.find_spec("numba") is None:
+        if importlib.util.find_spec("numba") is None:
             raise KernelBuildError("FORMATION_SIM_KERNEL=numba needs numba: pip install -e '.[fast]'")
         return "numba"
     if want == "python":

@@ -402,10 +402,15 @@ def use_compiled(functions: dict, backend: str) -> None:
     COMPILED, BACKEND = True, backend
 
 
+# Every kernel, callees before their callers: numba resolves a function's globals when it compiles it, so a
+# caller must find its callees compiled already (enable_numba here, sim.kernel_aot.build).
+COMPILE_ORDER = ("desat_gain", "minimize_saturation", "allocate_desaturated", "_integrate_axis", "_sat_sign", "_qmul",
+                 "_qnorm", "_clamp", "plant_step", "rate_update", "att_update", "inner")
+
+
 def enable_numba() -> bool:
     """Compile the kernels with numba (cached on disk); False when numba is not importable."""
-    global COMPILED, BACKEND, plant_step, desat_gain, minimize_saturation, allocate_desaturated, _integrate_axis
-    global _sat_sign, rate_update, _qmul, _qnorm, _clamp, att_update, inner
+    global COMPILED, BACKEND
     if COMPILED:
         return BACKEND == "numba"
     try:
@@ -413,19 +418,9 @@ def enable_numba() -> bool:
     except ImportError:
         return False
     j = numba.njit(cache=True)
-    # Callees first: numba resolves globals at compile time.
-    desat_gain = j(desat_gain)
-    minimize_saturation = j(minimize_saturation)
-    allocate_desaturated = j(allocate_desaturated)
-    _integrate_axis = j(_integrate_axis)
-    _sat_sign = j(_sat_sign)
-    _qmul = j(_qmul)
-    _qnorm = j(_qnorm)
-    _clamp = j(_clamp)
-    plant_step = j(plant_step)
-    rate_update = j(rate_update)
-    att_update = j(att_update)
-    inner = j(inner)
+    g = globals()
+    for name in COMPILE_ORDER:
+        g[name] = j(g[name])
     COMPILED, BACKEND = True, "numba"
     return True
 

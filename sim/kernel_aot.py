@@ -38,8 +38,6 @@ EXPORTS = {
     "att_update": f"UniTuple(f8, 3)({_V}, f8, f8, f8, f8, f8, f8, f8, f8, f8)",
     "allocate_desaturated": "UniTuple(f8, 4)(f8, f8, f8, f8)",
 }
-# Called by the exported ones only: compiled into the module with them, not exported.
-_CALLEES = ("desat_gain", "minimize_saturation", "_integrate_axis", "_sat_sign", "_qmul", "_qnorm", "_clamp")
 
 
 class KernelBuildError(RuntimeError):
@@ -80,7 +78,7 @@ def build(directory: Path) -> Path:
     except ImportError:
         raise KernelBuildError("building the compiled kernel needs numba: pip install -e '.[fast]'") from None
     g = vars(kernel)
-    originals = {name: g[name] for name in (*EXPORTS, *_CALLEES)}
+    originals = {name: g[name] for name in kernel.COMPILE_ORDER}
     try:
         directory.mkdir(parents=True, exist_ok=True)
     except OSError as exc:
@@ -89,8 +87,8 @@ def build(directory: Path) -> Path:
     with tempfile.TemporaryDirectory(prefix="formation-kernel-build-") as scratch:
         saved, tempfile.tempdir = tempfile.tempdir, scratch
         try:
-            # Callees first, as numba resolves a function's globals when it compiles it (as kernel.enable_numba).
-            for name in (*_CALLEES, "plant_step", "rate_update", "att_update", "allocate_desaturated"):
+            # Callees first (kernel.COMPILE_ORDER); the exported ones are compiled again from their source below.
+            for name in kernel.COMPILE_ORDER:
                 g[name] = numba.njit(originals[name])
             cc = CC(module_name())
             cc.output_dir = str(directory)
@@ -132,6 +130,11 @@ def load(directory: Path):
     return module
 
 
+def _missing(directory: Path) -> KernelBuildError:
+    return KernelBuildError(f"no compiled kernel for this sim/kernel.py in {directory}: build it with "
+                            "`formation-sim --build-kernel` (numba and a C compiler needed once)")
+
+
 def enable(directory: Path | None = None) -> Path:
     """Run `sim.kernel` on the compiled module from `directory` (default `kernel_dir()`); returns its path.
     Raises KernelBuildError with a one-line reason when it is not there. Call it before any vehicle is built: the
@@ -139,8 +142,7 @@ def enable(directory: Path | None = None) -> Path:
     directory = kernel_dir() if directory is None else directory
     module = load(directory)
     if module is None:
-        raise KernelBuildError(f"no compiled kernel for this sim/kernel.py in {directory}: build it with "
-                               "`formation-sim --build-kernel` (numba and a C compiler needed once)")
+        raise _missing(directory)
     kernel.use_compiled({name: getattr(module, name) for name in EXPORTS}, "aot")
     return module_path(directory)
 
@@ -173,8 +175,7 @@ def check(env: dict[str, str] | None = None) -> str:
     # kernel must not pay for numpy.
     built = module_path(directory).exists() and load(directory) is not None
     if want == "aot" and not built:
-        raise KernelBuildError(f"no compiled kernel for this sim/kernel.py in {directory}: build it with "
-                               "`formation-sim --build-kernel` (numba and a C compiler needed once)")
+        raise _missing(directory)
     if want == "auto":
         return "aot" if built else "python"
     return want

@@ -24,7 +24,6 @@ from sim import kernel, kernel_aot
 from sim.autopilot import SimAutopilot
 from sim.clock import clock_from_env
 from sim.config import SimConfigError, load_sim_config
-from sim.kernel_aot import KernelBuildError
 from sim.transport import UdpTransport, parse_host_port
 
 OFFBOARD_BIND_BASE = 14580
@@ -81,7 +80,7 @@ def _build_kernel() -> int:
     directory = kernel_aot.kernel_dir()
     try:
         path = kernel_aot.build(directory)
-    except KernelBuildError as exc:
+    except kernel_aot.KernelBuildError as exc:
         return _fail(str(exc))
     print(path)
     return 0
@@ -105,7 +104,7 @@ def main(argv: list[str] | None = None) -> int:
         remotes = _ports(args.remote, ids, OFFBOARD_REMOTE_BASE, "--remote")
         cfgs = [load_sim_config(args.scenario, vid) for vid in ids]
         clock = clock_from_env(args.speed, args.epoch)
-    except (_UsageError, SimConfigError, KernelBuildError) as exc:
+    except (_UsageError, SimConfigError, kernel_aot.KernelBuildError) as exc:
         return _fail(str(exc))
     except ValueError as exc:  # bad --speed / --epoch / HOST:PORT / environment
         return _fail(str(exc))

@@ -7,9 +7,10 @@ landing) on a generated N-vehicle scenario at 1 kHz physics and reports simulate
 "worker_round_ms" is each worker's mean round (the coordinator's own block first) and "coordinator_wait_ms" the
 mean wait for the children after its own round: the cost of an uneven split and of the pipe.
 
-The simulator's inner loop (sim.kernel) runs numba-compiled here when numba is importable, unless
-FORMATION_SIM_NUMBA=0 (or --no-numba); the one-off compile / cache load is done before the clock starts and
-reported as "kernel_load_s". "kernel": "numba" | "python".
+`--kernel` chooses what runs the simulator's inner loop (sim.kernel): "numba" (its JIT; the default when numba is
+importable, unless FORMATION_SIM_NUMBA=0), "aot" (the module compiled ahead of time, sim.kernel_aot; built first
+if missing) or "python". `--no-numba` and `--aot` are the older spellings of the last two. The one-off compile /
+load is done before the clock starts and reported as "kernel_load_s"; "kernel" says what ran.
 """
 
 from __future__ import annotations
@@ -23,27 +24,30 @@ from pathlib import Path
 
 from agent.scenario import load_scenario
 from bench.scenario_gen import write
+from bench.sim_kernel import ensure_aot_kernel
 from launcher.argtypes import at_least, positive
 from launcher.inproc import make_fleet
 from launcher.launch import MAX_ID
 from launcher.sequence import Sequencer
 from sim import kernel
 
+KERNELS = ("python", "numba", "aot")
 
-def run(n: int, duration_s: float, rate_hz: float, use_numba: bool | None = None, workers: int = 1,
-        aot: bool = False) -> dict:
-    """aot: the kernel module compiled ahead of time (sim.kernel_aot; built first if missing) instead of numba's
-    JIT. Forked workers inherit it."""
-    if use_numba is None:
-        use_numba = kernel.numba_wanted(default=True) and not aot
+
+def run(n: int, duration_s: float, rate_hz: float, sim_kernel: str | None = None, workers: int = 1) -> dict:
+    """sim_kernel: one of KERNELS, or None for numba's JIT when it is wanted and importable (FORMATION_SIM_NUMBA),
+    plain Python otherwise. Forked workers inherit the coordinator's kernel."""
+    if sim_kernel is None:
+        sim_kernel = "numba" if kernel.numba_wanted(default=True) else "python"
+    if sim_kernel not in KERNELS:
+        raise ValueError(f"unknown sim kernel {sim_kernel!r} (one of {', '.join(KERNELS)})")
     t0 = time.perf_counter()
-    if aot:
-        from bench.scale import ensure_aot_kernel
+    if sim_kernel == "aot":
         from sim import kernel_aot
 
         ensure_aot_kernel()
         kernel_aot.enable()
-    elif use_numba:
+    elif sim_kernel == "numba":
         kernel.enable_numba()
     kernel.warm_up()
     load_s = time.perf_counter() - t0
@@ -74,15 +78,15 @@ def main(argv=None) -> int:
     ap.add_argument("--vehicles", type=at_least(1, hi=MAX_ID), default=16)
     ap.add_argument("--duration", type=positive(), default=20.0, help="formation phase, s (plus take-off/landing)")
     ap.add_argument("--rate", type=at_least(1.0, float, 1000.0), default=50.0, help="control rate, Hz")
-    ap.add_argument("--no-numba", action="store_true", help="plain-Python kernel (default: numba if importable)")
-    ap.add_argument("--aot", action="store_true",
-                    help="the kernel compiled ahead of time (formation-sim --build-kernel) instead of numba's JIT")
+    ap.add_argument("--kernel", choices=KERNELS, default=None,
+                    help="what runs the sims' inner loop (default: numba's JIT if importable, else python)")
+    ap.add_argument("--no-numba", dest="kernel", action="store_const", const="python", help="= --kernel python")
+    ap.add_argument("--aot", dest="kernel", action="store_const", const="aot",
+                    help="= --kernel aot (the module of formation-sim --build-kernel, built first if missing)")
     ap.add_argument("--workers", type=at_least(1), default=1, help="processes the vehicles are split over (default 1)")
     ap.add_argument("--json", action="store_true")
     args = ap.parse_args(argv)
-    if args.aot and args.no_numba:
-        ap.error("--aot and --no-numba: choose one kernel")
-    res = run(args.vehicles, args.duration, args.rate, False if args.no_numba else None, args.workers, args.aot)
+    res = run(args.vehicles, args.duration, args.rate, args.kernel, args.workers)
     print(json.dumps(res) if args.json else
           f"{res['vehicles']} vehicles: {res['sim_seconds']} s simulated in {res['wall_seconds']} s wall "
           f"= {res['realtime_factor']}x real time ({res['workers']} worker{'s' if res['workers'] > 1 else ''})")

@@ -33,7 +33,6 @@ import json
 import os
 import shutil
 import statistics
-import subprocess
 import sys
 import tempfile
 import time
@@ -41,6 +40,7 @@ from pathlib import Path
 
 from agent.formation import FormationPlan
 from bench.scenario_gen import write
+from bench.sim_kernel import ensure_aot_kernel
 from launcher.argtypes import at_least, positive
 from launcher.launch import MAX_ID, LaunchError, LaunchOptions, MultiProcessFleet, prepare, router_endpoint
 from launcher.metrics import edge_errors_now
@@ -79,18 +79,6 @@ def sims_on_kernel(logs: Path, backend: str) -> int:
         n += sum(line.startswith("formation-sim: vehicle ") and line.rstrip().endswith(f" kernel {backend}")
                  for line in f.read_text(errors="replace").splitlines())
     return n
-
-
-def ensure_aot_kernel() -> None:
-    """The sims' compiled kernel (sim.kernel_aot) for this sim/kernel.py: built once, in a process of its own, as a
-    user would (`formation-sim --build-kernel`), when the kernel directory has none."""
-    from sim import kernel_aot
-
-    if kernel_aot.load(kernel_aot.kernel_dir()) is not None:
-        return
-    out = subprocess.run([sys.executable, "-m", "sim.main", "--build-kernel"], capture_output=True, text=True)
-    if out.returncode != 0:
-        raise RuntimeError((out.stderr.strip().splitlines() or [f"--build-kernel exit {out.returncode}"])[-1])
 
 
 class BenchFleet(MultiProcessFleet):

@@ -1,12 +1,13 @@
 """The simulator's inner loop as float-only kernels: physics step, body-rate PID + allocation, attitude loop.
 
 ONE implementation, three ways to run it: plain Python (the default; state in Python lists, which index
-fast from the interpreter), compiled with numba's JIT (`FORMATION_SIM_NUMBA=1` and numba installed; state in
-float64 arrays), or compiled ahead of time into an extension module that needs numpy but not numba at run
-time (`sim.kernel_aot`: `formation-sim --build-kernel` once, then `FORMATION_SIM_KERNEL=aot`; float64
-arrays too). `sim.physics.QuadPlant`, `sim.rate_control.RateController` and
-`sim.attitude_control.AttitudeController` are thin wrappers that keep their state vectors here, and
-`SimAutopilot.advance` runs all physics steps between two outer-loop ticks in one `inner` call.
+fast from the interpreter), compiled with numba's JIT (`FORMATION_SIM_KERNEL=numba`, or the older
+`FORMATION_SIM_NUMBA=1`, with numba installed; state in float64 arrays), or compiled ahead of time into an
+extension module that needs numpy but not numba at run time (`sim.kernel_aot`: `formation-sim --build-kernel`
+once, then `FORMATION_SIM_KERNEL=aot`; float64 arrays too). `sim.physics.QuadPlant`,
+`sim.rate_control.RateController` and `sim.attitude_control.AttitudeController` are thin wrappers that keep
+their state vectors here, and `SimAutopilot.advance` runs all physics steps between two outer-loop ticks in one
+`inner` call.
 
 Why the JIT is opt-in: numba costs ~100 MB of RSS per process and ~1-2 s of import + cache load (a first compile
 takes 10-20 s and is cached under __pycache__); worth it where many vehicles share one process (`bench.inproc`
@@ -47,8 +48,10 @@ NPA = 7
 I_FACTOR_SCALE = math.radians(400.0)
 
 
-def numba_wanted(default: bool = False) -> bool:
-    v = os.environ.get("FORMATION_SIM_NUMBA")
+def numba_wanted(default: bool = False, env: dict[str, str] | None = None) -> bool:
+    """FORMATION_SIM_NUMBA, the older switch for numba's JIT (FORMATION_SIM_KERNEL=numba is the newer), read where a
+    kernel is chosen (sim.kernel_aot.check, bench.inproc): importing this module compiles nothing."""
+    v = (os.environ if env is None else env).get("FORMATION_SIM_NUMBA")
     return default if v in (None, "") else v not in ("0", "false", "no")
 
 
@@ -449,6 +452,3 @@ def warm_up() -> None:
           0.001)
     allocate_desaturated(0.95, 0.2, 0.0, 0.0)
 
-
-if numba_wanted():
-    enable_numba()

@@ -77,19 +77,32 @@ def build(directory: Path) -> Path:
         from numba.pycc import CC
     except ImportError:
         raise KernelBuildError("building the compiled kernel needs numba: pip install -e '.[fast]'") from None
-    g = vars(kernel)
-    originals = {name: g[name] for name in kernel.COMPILE_ORDER}
+    made = [d for d in (directory, *directory.parents) if not d.exists()]  # deepest first: what a failure removes
     try:
         directory.mkdir(parents=True, exist_ok=True)
     except OSError as exc:
         raise KernelBuildError(f"cannot create {directory}: {exc.strerror or exc}") from None
+    try:
+        return _compile(directory, numba.njit, CC)
+    except KernelBuildError:
+        for d in made:  # a failed build leaves no empty kernel directory behind (nor anything it had to create)
+            try:
+                d.rmdir()
+            except OSError:
+                break  # not empty: someone else's files
+        raise
+
+
+def _compile(directory: Path, njit, CC) -> Path:
+    g = vars(kernel)
+    originals = {name: g[name] for name in kernel.COMPILE_ORDER}
     # pycc and its compiler checks write scratch files through tempfile: into a directory removed afterwards.
     with tempfile.TemporaryDirectory(prefix="formation-kernel-build-") as scratch:
         saved, tempfile.tempdir = tempfile.tempdir, scratch
         try:
             # Callees first (kernel.COMPILE_ORDER); the exported ones are compiled again from their source below.
             for name in kernel.COMPILE_ORDER:
-                g[name] = numba.njit(originals[name])
+                g[name] = njit(originals[name])
             cc = CC(module_name())
             cc.output_dir = str(directory)
             cc.verbose = False
@@ -160,9 +173,11 @@ def check(env: dict[str, str] | None = None) -> str:
     want = env.get("FORMATION_SIM_KERNEL", "").strip().lower() or "auto"
     if want not in KERNELS:
         raise KernelBuildError(f"FORMATION_SIM_KERNEL must be one of {', '.join(KERNELS)}, got {want!r}")
-    if kernel.BACKEND == "numba":  # FORMATION_SIM_NUMBA=1 compiled it when sim.kernel was imported
+    if kernel.numba_wanted(env=env):  # the older switch: the same as FORMATION_SIM_KERNEL=numba
         if want not in ("auto", "numba"):
             raise KernelBuildError(f"FORMATION_SIM_KERNEL={want} and FORMATION_SIM_NUMBA=1: set one of them")
+        want = "numba"
+    if kernel.BACKEND == "numba" and want in ("auto", "numba"):  # this process compiled it already
         return "numba"
     if want == "numba":
         if importlib.util.find_spec("numba") is None:

@@ -54,7 +54,7 @@ print(json.dumps({"backend": kernel.BACKEND, "numba_loaded": "numba" in sys.modu
 
 
 def _env(directory: Path, **more) -> dict[str, str]:
-    env = dict(os.environ, FORMATION_KERNEL_DIR=str(directory), FORMATION_SIM_NUMBA="0", **more)
+    env = dict(os.environ, FORMATION_KERNEL_DIR=str(directory), FORMATION_SIM_NUMBA="0")
     env.pop("FORMATION_SIM_KERNEL", None)
     env.update(more)
     return env
@@ -188,6 +188,21 @@ def test_asked_for_and_missing_or_stale_the_compiled_kernel_is_one_line_and_exit
         assert "Traceback" not in r.stderr
 
 
+def test_the_older_numba_switch_chooses_the_kernel_where_it_is_chosen_not_on_import(tmp_path: Path):
+    """FORMATION_SIM_NUMBA=1 means FORMATION_SIM_KERNEL=numba for the sims (check), and importing sim.kernel with
+    it set compiles nothing: a launcher that checks the kernel does not load numba's JIT for its sims."""
+    env = _env(tmp_path, FORMATION_SIM_NUMBA="1")
+    assert kernel_aot.check(env) == "numba"
+    assert kernel_aot.check({**env, "FORMATION_SIM_KERNEL": "numba"}) == "numba"
+    with pytest.raises(kernel_aot.KernelBuildError, match="set one of them"):
+        kernel_aot.check({**env, "FORMATION_SIM_KERNEL": "python"})
+    assert kernel_aot.check({**env, "FORMATION_SIM_NUMBA": "0"}) == "python"  # nothing built in tmp_path
+    code = ("import sys; from sim import kernel, kernel_aot; print(kernel_aot.check(), kernel.BACKEND, "
+            "'numba' in sys.modules)")
+    r = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True, timeout=60)
+    assert r.returncode == 0 and r.stdout.split() == ["numba", "python", "False"], (r.stdout, r.stderr)
+
+
 def test_the_module_name_follows_the_kernel_source(tmp_path: Path, monkeypatch):
     name = kernel_aot.module_name()
     copy = tmp_path / "kernel.py"
@@ -210,7 +225,8 @@ def test_without_a_c_compiler_the_build_is_one_line_and_exit_2(tmp_path: Path):
                        env=_env(tmp_path / "kernel", CC="/nonexistent/cc"), capture_output=True, text=True, timeout=120)
     lines = r.stderr.strip().splitlines()
     assert r.returncode == 2 and len(lines) == 1 and "compiling the kernel failed" in lines[0], r.stderr
-    assert "without the compiler" in lines[0] and not list((tmp_path / "kernel").glob("*.so"))
+    assert "without the compiler" in lines[0]
+    assert not (tmp_path / "kernel").exists()  # the directory the build made is gone with its failure
 
 
 def test_without_numba_the_build_is_one_line_and_exit_2(tmp_path: Path):

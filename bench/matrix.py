@@ -39,8 +39,9 @@ SCALE = [(4, 100, "mesh", 1, 1), (8, 100, "mesh", 1, 1), (16, 100, "mesh", 1, 1)
 # default agents saturate the machine (the sixteenth pass); their state age includes the wait for the tick.
 SCALE_ONBOARD = [(16, 100, "mesh", 1, 1), (32, 50, "router", 1, 1)]
 # The same shape with the sims' inner loop compiled ahead of time (`--sim-kernel aot`, the seventeenth pass), with
-# the default agents and the onboard ones.
-SCALE_AOT = [(16, 100, "mesh", 1, 1), (32, 50, "router", 1, 1)]
+# the default agents and the onboard ones; and 32 at 50 Hz with those sims 4 per process, still an agent each (the
+# eighteenth pass: all three 32 @ 50 Hz targets).
+SCALE_AOT = [(16, 100, "mesh", 1, 1), (32, 50, "router", 1, 1), (32, 50, "router", 4, 1)]
 SCALE_WINDOW_S = 10.0
 INPROC = [1, 16, 64]
 INPROC_WORKERS = [1, 2]

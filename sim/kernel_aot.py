@@ -79,10 +79,10 @@ def build(directory: Path) -> Path:
         raise KernelBuildError("building the compiled kernel needs numba: pip install -e '.[fast]'") from None
     made = [d for d in (directory, *directory.parents) if not d.exists()]  # deepest first: what a failure removes
     try:
-        directory.mkdir(parents=True, exist_ok=True)
-    except OSError as exc:
-        raise KernelBuildError(f"cannot create {directory}: {exc.strerror or exc}") from None
-    try:
+        try:
+            directory.mkdir(parents=True, exist_ok=True)
+        except OSError as exc:
+            raise KernelBuildError(f"cannot create {directory}: {exc.strerror or exc}") from None
         return _compile(directory, numba.njit, CC)
     except KernelBuildError:
         for d in made:  # a failed build leaves no empty kernel directory behind (nor anything it had to create)
@@ -181,7 +181,8 @@ def check(env: dict[str, str] | None = None) -> str:
         return "numba"
     if want == "numba":
         if importlib.util.find_spec("numba") is None:
-            raise KernelBuildError("FORMATION_SIM_KERNEL=numba needs numba: pip install -e '.[fast]'")
+            asked = "FORMATION_SIM_NUMBA=1" if kernel.numba_wanted(env=env) else "FORMATION_SIM_KERNEL=numba"
+            raise KernelBuildError(f"{asked} needs numba: pip install -e '.[fast]'")
         return "numba"
     if want == "python":
         return "python"

@@ -188,7 +188,7 @@ def test_asked_for_and_missing_or_stale_the_compiled_kernel_is_one_line_and_exit
         assert "Traceback" not in r.stderr
 
 
-def test_the_older_numba_switch_chooses_the_kernel_where_it_is_chosen_not_on_import(tmp_path: Path):
+def test_the_older_numba_switch_chooses_the_kernel_where_it_is_chosen_not_on_import(tmp_path: Path, monkeypatch):
     """FORMATION_SIM_NUMBA=1 means FORMATION_SIM_KERNEL=numba for the sims (check), and importing sim.kernel with
     it set compiles nothing: a launcher that checks the kernel does not load numba's JIT for its sims."""
     env = _env(tmp_path, FORMATION_SIM_NUMBA="1")
@@ -197,6 +197,12 @@ def test_the_older_numba_switch_chooses_the_kernel_where_it_is_chosen_not_on_imp
     with pytest.raises(kernel_aot.KernelBuildError, match="set one of them"):
         kernel_aot.check({**env, "FORMATION_SIM_KERNEL": "python"})
     assert kernel_aot.check({**env, "FORMATION_SIM_NUMBA": "0"}) == "python"  # nothing built in tmp_path
+    with monkeypatch.context() as m:  # without numba, the error names the variable that asked for it
+        m.setattr(kernel_aot.importlib.util, "find_spec", lambda name: None)
+        with pytest.raises(kernel_aot.KernelBuildError, match=r"^FORMATION_SIM_NUMBA=1 needs numba"):
+            kernel_aot.check(env)
+        with pytest.raises(kernel_aot.KernelBuildError, match=r"^FORMATION_SIM_KERNEL=numba needs numba"):
+            kernel_aot.check({**env, "FORMATION_SIM_NUMBA": "0", "FORMATION_SIM_KERNEL": "numba"})
     code = ("import sys; from sim import kernel, kernel_aot; print(kernel_aot.check(), kernel.BACKEND, "
             "'numba' in sys.modules)")
     r = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True, timeout=60)

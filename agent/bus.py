@@ -176,6 +176,16 @@ def zenoh_error_text(exc: BaseException) -> str:
     return re.sub(r" at /\S+\.rs:\d+\.?", "", text).strip() or type(exc).__name__
 
 
+# Zenoh's five runtimes (app, acc, tx, rx with 2 workers, net) handed over to net's one worker: the ZENOH_RUNTIME for
+# a process with one agent (its few links need no more threads). A state received then wakes one Zenoh thread,
+# not two. The onboard unit sets it (deploy/formation-agent@.service), and `formation launch` gives it to each
+# agent process of one vehicle unless ZENOH_RUNTIME is set already: at 16 @ 100 Hz with a sim each, 0.1-2.1 points
+# less per agent in 6 alternated rounds, the state age's tails no longer (docs/PERFORMANCE.md, eighteenth pass).
+# Several agents in one process keep Zenoh's defaults: their session carries all of them (thirteenth pass: 128
+# against 120 % at 4 per process).
+ONE_AGENT_ZENOH_RUNTIME = "(app: (handover: net), acc: (handover: net), tx: (handover: net), rx: (handover: net))"
+
+
 def zenoh_config(network=None, config_file: str | None = None):
     """A zenoh.Config: the `--zenoh` JSON5 file as is, else the scenario's [network] section (or its safe
     defaults: peer, listen tcp/127.0.0.1:0, multicast scouting on "lo"). Never the library's stock config,

@@ -192,6 +192,18 @@ def sim_argv(py: str, scen: str, ids: list[int], ports: dict[int, tuple[int, int
     return argv
 
 
+def agent_environment(env: dict[str, str], ids: list[int], inherited: dict[str, str] | None = None) -> dict[str, str]:
+    """The variables an agent process of the vehicles `ids` is given on top of this process's environment
+    (`inherited`, default os.environ): `env`, and for one vehicle the onboard unit's ZENOH_RUNTIME (Zenoh's runtimes
+    on one thread, agent.bus.ONE_AGENT_ZENOH_RUNTIME), unless ZENOH_RUNTIME is set already (the user's wins)."""
+    from agent.bus import ONE_AGENT_ZENOH_RUNTIME
+
+    inherited = os.environ if inherited is None else inherited
+    if len(ids) != 1 or "ZENOH_RUNTIME" in env or "ZENOH_RUNTIME" in inherited:
+        return env
+    return {**env, "ZENOH_RUNTIME": ONE_AGENT_ZENOH_RUNTIME}
+
+
 def vehicle_cpus(ids: list[int], cpus: list[int]) -> frozenset[int] | None:
     """The CPUs a process serving the vehicles `ids` is confined to with --pin-cpus: vehicle i's is
     cpus[(i - 1) % len(cpus)], so an agent and its sim share one CPU's caches; None (no confinement) when that is
@@ -297,8 +309,9 @@ class MultiProcessFleet:
                 # one per --id (agent/main.py), a virtual leader's unused
                 for vid in ids:
                     argv += ["--mavlink", by_id[vid].mavlink or f"udpin:127.0.0.1:{ports[vid][0]}"]
-            child = self.sup.spawn(process_name("agent", ids), argv + list(self.opts.extra_agent_args), env,
-                                   cpus=cpus and vehicle_cpus(ids, cpus), death_signal=AGENT_DEATH_SIGNAL)
+            child = self.sup.spawn(process_name("agent", ids), argv + list(self.opts.extra_agent_args),
+                                   agent_environment(env, ids), cpus=cpus and vehicle_cpus(ids, cpus),
+                                   death_signal=AGENT_DEATH_SIGNAL)
             self.children_by_role["agent"].append(child)
             self.vehicles_of[child.pid] = list(ids)
 

@@ -18,6 +18,7 @@ import pytest
 import zenoh
 
 from agent import wire
+from agent.bus import ONE_AGENT_ZENOH_RUNTIME
 from agent.clock import RunClock
 from agent.command import send_command
 from agent.mavlink_transport import open_transport
@@ -207,6 +208,8 @@ def test_the_onboard_unit_runs_zenoh_on_one_thread(fleet, spawn, onboard):
     stop = threading.Event()
     px, th = run_fake_px4(port, stop, sysid=2, start=(0.5, 0.0, 0.0))
     env = {k: v for k, v in os.environ.items() if k != "ZENOH_RUNTIME"}
+    # One value for the unit and for the launcher's agents of one vehicle (launcher.launch.agent_environment)
+    assert unit_environment("ZENOH_RUNTIME") == ONE_AGENT_ZENOH_RUNTIME
     if onboard:
         env["ZENOH_RUNTIME"] = unit_environment("ZENOH_RUNTIME")
     try:

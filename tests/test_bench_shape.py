@@ -122,9 +122,14 @@ def test_scale_shape(n, topology, sims_per_process, agents_per_process, pin, onb
                       "sims_per_process", "agents_per_process", "agents_reporting", "exited", "pin_cpus",
                       "in_formation", "onboard_agents", "agent_state_intake", "agents_with_zenoh_runtime",
                       "sim_vehicles_on_kernel"}
-    # --onboard-agents reached the agents: the tick intake in their scenario, the runtime in their environment
+    # --onboard-agents reached the agents: the tick intake in their scenario. The unit's runtime is in the environment
+    # of every agent process of one vehicle, as the launcher starts them (launcher.launch.agent_environment), and of
+    # no process of several (--pin-cpus splits a group of 2 over 2 CPUs into two of one)
     assert r["onboard_agents"] == onboard and r["agent_state_intake"] == ("tick" if onboard else "arrival")
-    assert r["agents_with_zenoh_runtime"] == (n if onboard else 0)
+    from launcher.launch import id_groups
+
+    groups = id_groups(list(range(1, n + 1)), agents_per_process, len(os.sched_getaffinity(0)) if pin else 1)
+    assert r["agents_with_zenoh_runtime"] == (n if onboard else sum(len(g) for g in groups if len(g) == 1))
     assert r["agents_reporting"] == n and r["exited"] == 0 and r["in_formation"] == n
     assert r["sims_per_process"] == sims_per_process and r["cpu_percent"]["sim_mean"] > 0 and r["pin_cpus"] == pin
     assert r["agents_per_process"] == agents_per_process and r["cpu_percent"]["agent_mean"] > 0

@@ -136,6 +136,22 @@ def test_pinned_vehicles_share_a_cpu_with_their_sim_and_spread_over_the_cpus():
     assert process_name("agent", [1, 2, 3]) == "agents-1-3" and process_name("agent", [4]) == "agent-4"
 
 
+def test_an_agent_process_of_one_vehicle_runs_zenoh_on_one_thread_unless_told_otherwise():
+    """`formation launch` gives an agent process of one vehicle the onboard unit's ZENOH_RUNTIME; a process of
+    several agents keeps Zenoh's defaults, and a ZENOH_RUNTIME of the user's (in the launcher's environment or in
+    the variables handed down) is left as it is."""
+    from agent.bus import ONE_AGENT_ZENOH_RUNTIME
+    from launcher.launch import agent_environment
+
+    env = {"FORMATION_EPOCH": "1.0"}
+    assert agent_environment(env, [3], inherited={}) == {**env, "ZENOH_RUNTIME": ONE_AGENT_ZENOH_RUNTIME}
+    assert agent_environment(env, [3, 4], inherited={}) == env
+    assert agent_environment(env, [3], inherited={"ZENOH_RUNTIME": "()"}) == env  # the child inherits "()"
+    mine = {**env, "ZENOH_RUNTIME": "(rx: (worker_threads: 3))"}
+    assert agent_environment(mine, [3], inherited={}) == mine
+    assert env == {"FORMATION_EPOCH": "1.0"}  # the caller's dict is not changed
+
+
 def test_spawn_confines_a_child_and_all_its_threads_to_the_given_cpus(tmp_path):
     from launcher.supervise import Supervisor
 

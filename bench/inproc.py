@@ -29,7 +29,7 @@ from launcher.argtypes import at_least, positive
 from launcher.inproc import make_fleet
 from launcher.launch import MAX_ID
 from launcher.sequence import Sequencer
-from sim import kernel
+from sim import kernel, kernel_aot
 
 KERNELS = ("python", "numba", "aot")
 
@@ -43,12 +43,8 @@ def run(n: int, duration_s: float, rate_hz: float, sim_kernel: str | None = None
         raise ValueError(f"unknown sim kernel {sim_kernel!r} (one of {', '.join(KERNELS)})")
     t0 = time.perf_counter()
     if sim_kernel == "aot":
-        from sim import kernel_aot
-
         ensure_aot_kernel()
-        kernel_aot.enable()
-    elif sim_kernel == "numba":
-        kernel.enable_numba()
+    kernel_aot.use(sim_kernel)
     kernel.warm_up()
     load_s = time.perf_counter() - t0
     with tempfile.TemporaryDirectory() as d:

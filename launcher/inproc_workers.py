@@ -156,12 +156,9 @@ def _worker_main(conn, others, sc, scenario_file, vids, t0, backend, ppid) -> No
     for c in others:  # inherited ends of the coordinator: close them so that EOF means what it says
         c.close()
     if backend != kernel.BACKEND:  # a spawned (not forked) worker: the same kernel as the coordinator
-        if backend == "aot":
-            from sim import kernel_aot
+        from sim import kernel_aot
 
-            kernel_aot.enable()
-        elif backend == "numba":
-            kernel.enable_numba()
+        kernel_aot.use(backend)
     try:
         shard = _Shard(sc, scenario_file, vids, t0)
     except Exception as exc:

@@ -173,7 +173,8 @@ def check(env: dict[str, str] | None = None) -> str:
     want = env.get("FORMATION_SIM_KERNEL", "").strip().lower() or "auto"
     if want not in KERNELS:
         raise KernelBuildError(f"FORMATION_SIM_KERNEL must be one of {', '.join(KERNELS)}, got {want!r}")
-    if kernel.numba_wanted(env=env):  # the older switch: the same as FORMATION_SIM_KERNEL=numba
+    legacy = kernel.numba_wanted(env=env)
+    if legacy:  # the older switch: the same as FORMATION_SIM_KERNEL=numba
         if want not in ("auto", "numba"):
             raise KernelBuildError(f"FORMATION_SIM_KERNEL={want} and FORMATION_SIM_NUMBA=1: set one of them")
         want = "numba"
@@ -181,7 +182,7 @@ def check(env: dict[str, str] | None = None) -> str:
         return "numba"
     if want == "numba":
         if importlib.util.find_spec("numba") is None:
-            asked = "FORMATION_SIM_NUMBA=1" if kernel.numba_wanted(env=env) else "FORMATION_SIM_KERNEL=numba"
+            asked = "FORMATION_SIM_NUMBA=1" if legacy else "FORMATION_SIM_KERNEL=numba"
             raise KernelBuildError(f"{asked} needs numba: pip install -e '.[fast]'")
         return "numba"
     if want == "python":
@@ -200,9 +201,15 @@ def check(env: dict[str, str] | None = None) -> str:
 def select(env: dict[str, str] | None = None) -> str:
     """Run `sim.kernel` on the kernel that `check` resolves (call it before any vehicle is built); returns it."""
     env = os.environ if env is None else env
-    backend = check(env)
+    return use(check(env), kernel_dir(env))
+
+
+def use(backend: str, directory: Path | None = None) -> str:
+    """Run `sim.kernel` on `backend` ("python", "numba", "aot" from `directory`), unless it already runs it; returns
+    what runs. The one place that switches a process's kernel: `select`, a spawned lockstep worker (the
+    coordinator's kernel), `bench.inproc`."""
     if backend == "aot" and kernel.BACKEND != "aot":
-        enable(kernel_dir(env))
+        enable(directory)
     elif backend == "numba" and kernel.BACKEND != "numba":
         kernel.enable_numba()
     return kernel.BACKEND

@@ -7,9 +7,12 @@ wraps with a UDP transport and a real-time loop:
     ap.advance(t_s)                               # run up to run time t_s (clock seconds)
     ap.truth                                      # true world-frame (ENU) state, for logging
 
-`advance` first handles every datagram the transport has pending (stamped with the physics time at
-which it is handled), then steps physics at the physics rate, the attitude loop at the attitude rate
-and the commander + outer loop + telemetry at the position rate, until the next step would pass t_s.
+`advance` reads every datagram the transport has pending, then steps physics at the physics rate, the
+attitude loop at the attitude rate and the commander + outer loop + telemetry at the position rate, until
+the next step would pass t_s. Each outer tick first handles the datagrams that had arrived by one physics step
+after it (stamped with the physics time at which they are handled): with a transport that stamps arrivals
+and a clock that maps run time to wall time, a datagram read late acts where it would have acted had the
+loop woken at every tick (`next_wake_s`); without, at the first outer tick of the advance that reads it.
 """
 
 from __future__ import annotations
@@ -34,6 +37,10 @@ from sim.position_control import (
 )
 from sim.rate_control import RateController, RateGains
 from sim.telemetry import Telemetry
+
+# The longest the real-time loop goes without waking (`next_wake_s`) when no telemetry is due meanwhile: it bounds
+# how late a reply (COMMAND_ACK, PARAM_VALUE, TIMESYNC) leaves. 20 ms: two outer ticks at PX4's 100 Hz.
+MAX_WAKE_GAP_S = 0.02
 
 _PN, _PE, _PD, _VN, _VE, _VD = kernel.PN, kernel.PE, kernel.PD, kernel.VN, kernel.VE, kernel.VD
 _QW, _QX, _QY, _QZ, _ON_GROUND = kernel.QW, kernel.QX, kernel.QY, kernel.QZ, kernel.ON_GROUND
@@ -90,6 +97,11 @@ class SimAutopilot:
             self.links.append(Link(gcs_transport, config.vehicle_id, 1, s.telemetry_rate_hz))
         for link in self.links:
             link.batch = True  # one datagram per advance() and link (flushed there)
+        # Input read late can still act as of its arrival: every link's transport stamps arrivals, and the clock
+        # says when a run time was on the wall (the real-time process; not a lockstep's manual clock).
+        self._wall_at = getattr(clock, "wall_at", None)
+        self.reads_late = self._wall_at is not None and all(link.stamps_arrivals for link in self.links)
+        self._gap_ticks = max(1, int(MAX_WAKE_GAP_S / self.dt_pos + 1e-9))
         self.telemetry = Telemetry(self)
         # Inner-loop targets (NED / FRD), written by the outer loop, read every step.
         self.q_sp = (self.plant.qw, self.plant.qx, self.plant.qy, self.plant.qz)
@@ -127,11 +139,48 @@ class SimAutopilot:
             for link in self.links:
                 link.flush()
 
+    def next_wake_s(self) -> float:
+        """The run time at which the real-time loop should next advance this vehicle: one physics step after the
+        next outer tick that sends telemetry, and no later than MAX_WAKE_GAP_S of outer ticks on; without
+        `reads_late`, one physics step after the next outer tick. Waking one step after a tick runs that tick
+        (a step index on a tick boundary is a tick still to run) with its telemetry on time.
+
+        The ticks in between run in the catch-up of the next wake, with the same input at the same ticks as if
+        the loop had woken for them (`_handle_input`): what changes is only when replies leave, up to the gap
+        later. That halves the wake-ups of a vehicle streaming its telemetry at 50 Hz, each of which costs this
+        VM ~40-55 us and a cold outer tick."""
+        k, n = self.step_index, self.n_pos
+        b = -(-k // n) * n  # the next outer tick still to run
+        if self.reads_late and self._gap_ticks > 1:
+            due = math.inf  # stays +inf with every stream off
+            for link in self.links:
+                t = link.next_stream_due_s
+                if t < due:
+                    due = t
+            if due > self.t0_s + b * self.dt:
+                latest = b + (self._gap_ticks - 1) * n
+                if due == math.inf:
+                    b = latest
+                else:
+                    first = math.ceil((due - self.t0_s) / self.dt)  # GRID_SLACK_S is in `due`: a tick on it counts
+                    b = min(-(-first // n) * n, latest)
+        return self.paused_s + self.t0_s + (b + 1) * self.dt
+
+    def _handle_input(self, k: int) -> None:
+        """Before the outer tick at step k: the datagrams that had arrived by one physics step after it, which the
+        real-time loop, waking there for this tick, would have read (all of the inbox when arrivals are not
+        known)."""
+        until = None
+        for link in self.links:
+            if link.has_input:
+                if until is None and self.reads_late:
+                    until = self._wall_at(self.paused_s + self.t0_s + (k + 1) * self.dt)
+                link.receive_into(self.telemetry.handle, self.telemetry.handlers.values, until)
+
     def _advance(self, t_s: float, receive: bool) -> None:
         if receive:
-            handle, values = self.telemetry.handle, self.telemetry.handlers.values
             for link in self.links:
-                link.receive_into(handle, values)
+                link.pull()
         last = math.floor((t_s - self.t0_s) / self.dt + 1e-9)
         k = self.step_index
         if k >= last:
@@ -144,6 +193,7 @@ class SimAutopilot:
         while k < last:
             if k % n_pos == 0:
                 self.step_index = k
+                self._handle_input(k)
                 self._outer()
             if not self.motors_on:
                 if plant.resting():

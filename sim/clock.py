@@ -34,6 +34,10 @@ class ScaledWallClock:
         """Wall-clock seconds until run time t_s (negative when already past)."""
         return (t_s - self.now()) / self.speed
 
+    def wall_at(self, t_s: float) -> float:
+        """The wall-clock time (Unix seconds) at which this clock reads run time t_s."""
+        return self.epoch_s + (t_s - self.epoch_s) / self.speed
+
 
 class ManualClock:
     """A clock that only moves when told to: tests and lockstep drivers."""

@@ -1,9 +1,9 @@
 """One MAVLink 2 link: parser, sequence numbers and the telemetry stream schedule, over a transport.
 
 A transport is any object with `send(data: bytes) -> None` and `recv() -> list[bytes]` (non-blocking:
-every datagram pending). The UDP process passes a socket wrapper; the launcher's lockstep mode passes
-in-memory queues. Imports `pymavlink.dialects.v20.common` directly: `mavutil` costs 200-300 ms of
-start-up and drags in numpy.
+every datagram pending), and optionally `recv_timed()` (each datagram with its arrival time: sim/transport.py).
+The UDP process passes a socket wrapper; the launcher's lockstep mode passes in-memory queues. Imports
+`pymavlink.dialects.v20.common` directly: `mavutil` costs 200-300 ms of start-up and drags in numpy.
 """
 
 from __future__ import annotations
@@ -11,6 +11,7 @@ from __future__ import annotations
 import math
 import operator
 import struct
+from collections import deque
 
 from pymavlink.dialects.v20 import common as mavlink
 
@@ -146,6 +147,11 @@ class Link:
         self.received = 0
         self.bad = 0
         self.fast_receive = _MCRF4XX is not None  # False: every datagram through pymavlink's parser (tests)
+        # Datagrams read (`pull`) and not yet handled, with their arrival times (Unix seconds, or None).
+        self._inbox: deque[tuple[float | None, bytes]] = deque()
+        recv_timed = getattr(transport, "recv_timed", None)
+        self._recv_timed = recv_timed or (lambda: [(None, d) for d in transport.recv()])
+        self.stamps_arrivals = recv_timed is not None and bool(getattr(transport, "stamps_arrivals", False))
         # PX4 on a network link collects the messages of one loop iteration in one buffer and sends it as one
         # datagram (Mavlink::send_bytes / send_finish); so does this link when `batch` is on: frames queue
         # until `flush()` (SimAutopilot.advance calls it at its end) or until the next would pass BATCH_BYTES.
@@ -198,28 +204,62 @@ class Link:
         self._emit(b"".join((_MAGIC_V2, body, _CRC.pack(crc))))
         self.sent += 1
 
-    def receive(self) -> list:
-        return [m for _, m in self._receive(None)]
+    def pull(self) -> None:
+        """Read every datagram pending in the transport into this link's inbox, unhandled."""
+        self._inbox.extend(self._recv_timed())
 
-    def receive_into(self, handle, values_handlers) -> None:
-        """`for m in self.receive(): handle(self, m)`, except that a message the receive fast path takes and
-        `values_handlers` has a handler for goes to `values_handlers[msg_id](self, values)` (its field values in
-        wire order) with no pymavlink message object built (~2 us of the setpoint stream's per-message cost).
-        Every message is received before the first is handled, as with `receive`."""
-        for fn, m in self._receive(values_handlers):
+    @property
+    def has_input(self) -> bool:
+        """Whether the inbox holds a datagram not yet handled."""
+        return bool(self._inbox)
+
+    @property
+    def next_stream_due_s(self) -> float:
+        """The earliest time a telemetry stream is due (-inf before the first `due`, or after an interval changed)."""
+        return self._next_any_s
+
+    def receive(self) -> list:
+        self.pull()
+        return [m for _, m in self._receive(None, None)]
+
+    def receive_into(self, handle, values_handlers, until_s: float | None = None) -> None:
+        """`for m in self.receive(): handle(self, m)` over the inbox, except that a message the receive fast path
+        takes and `values_handlers` has a handler for goes to `values_handlers[msg_id](self, values)` (its field
+        values in wire order) with no pymavlink message object built (~2 us of the setpoint stream's per-message
+        cost). Every message is received before the first is handled, as with `receive`.
+
+        until_s (Unix seconds): only the datagrams that had arrived by then (and those of unknown arrival); the
+        later ones stay in the inbox. The caller `pull`s first."""
+        for fn, m in self._receive(values_handlers, until_s):
             if fn is None:
                 handle(self, m)
             else:
                 fn(self, m)
 
-    def _receive(self, values_handlers) -> list:
-        """(None, message) or (values handler, field values) per message pending, in order."""
+    def _take(self, until_s: float | None) -> list[bytes]:
+        inbox = self._inbox
+        if until_s is None or not inbox:
+            out = [data for _, data in inbox]
+            inbox.clear()
+            return out
+        out = []
+        while inbox:
+            t = inbox[0][0]
+            if t is not None and t > until_s:
+                break
+            out.append(inbox.popleft()[1])
+        return out
+
+    def _receive(self, values_handlers, until_s: float | None) -> list:
+        """(None, message) or (values handler, field values) per message of the inbox up to until_s, in order."""
+        if not self._inbox:
+            return []
         out = []
         mav = self.mav
         # The fast path only when pymavlink would accept what it accepts: no signing key (unsigned frames
         # may then be refused), no parser callback to call.
         fast = self.fast_receive and mav.signing.secret_key is None and mav.callback is None
-        for data in self.transport.recv():
+        for data in self._take(until_s):
             if fast and len(mav.buf) == mav.buf_index:  # nothing of an earlier datagram pending in pymavlink
                 r = _fast_values(data)
                 if r is not None:

@@ -158,15 +158,19 @@ PAUSE_NOTE_S = 10.0
 
 
 def run_many(aps: list[SimAutopilot], clock, until_s: float | None = None) -> None:
-    """Real-time loop: wake at each outer-loop tick of the run clock, read what arrived since, catch physics up,
-    for every vehicle of the process in turn.
+    """Real-time loop: wake when a vehicle has telemetry to send (`SimAutopilot.next_wake_s`: one physics step
+    after the outer tick it is due at, and at least every MAX_WAKE_GAP_S), read what arrived since, catch physics
+    up, for every vehicle of the process in turn.
 
-    One wake-up per outer tick (100 per second at the default 100 Hz), whatever the input rate and however many
-    vehicles: a wake-up costs 40-55 us of CPU on the development VM, and waking for every datagram as well
-    doubled them under a 100 Hz setpoint stream. Nothing is lost by waiting: a setpoint is first used by the
-    outer loop at its next tick either way (PX4's controllers too run on their own schedule); what does move is a
-    reply (COMMAND_ACK, PARAM_VALUE, TIMESYNC), which leaves up to one outer period (10 ms) later than on
-    arrival. Vehicles built with one t0_s share their tick boundaries, so the loop wakes once for all of them.
+    A wake-up costs 40-55 us of CPU on the development VM and leaves the next outer tick cold, so the loop wakes
+    for what must leave on time, not for every tick or every datagram: at the agents' 50 Hz telemetry, 50 times a
+    second instead of 100. Nothing is lost by waiting: the kernel stamps each datagram's arrival
+    (sim/transport.py), and each outer tick of the catch-up first handles the datagrams that had arrived by one
+    physics step after it, which is what it would have read had the loop woken for it (PX4's controllers too run
+    on their own schedule, and use a setpoint at their next tick). What does move is a reply (COMMAND_ACK,
+    PARAM_VALUE, TIMESYNC), which leaves up to MAX_WAKE_GAP_S (20 ms) later than on arrival. Without arrival
+    stamps the loop wakes at every outer tick, as it used to. Vehicles built with one t0_s share their tick
+    boundaries, so the loop wakes once for all of them.
 
     A process starved of CPU for longer than MAX_CATCH_UP_S does not simulate the whole stall at once: the
     simulated world pauses for the excess (whole outer periods), as PX4 SITL's lockstep does when its simulator
@@ -189,10 +193,7 @@ def run_many(aps: list[SimAutopilot], clock, until_s: float | None = None) -> No
                           f"{pause_s:.2f} s ({ap.paused_s:.2f} s in all): this machine runs the simulation slower "
                           "than real time", file=sys.stderr, flush=True)
             ap.advance(now - ap.paused_s)
-            # The outer tick at step k runs when physics steps out of k: a step index on a tick boundary is a tick
-            # still to run, so wake one physics step after the next boundary (not a period after: late telemetry).
-            k, n_pos = ap.step_index, ap.n_pos
-            due = ap.paused_s + ap.t0_s + (-(-k // n_pos) * n_pos + 1) * ap.dt
+            due = ap.next_wake_s()
             if wake is None or due < wake:
                 wake = due
         wait = clock.wall_until(wake)

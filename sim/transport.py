@@ -1,13 +1,29 @@
 """Transports for a Link: a UDP socket (the process) and an in-memory pipe (tests, lockstep mode).
 
-Duck type: `send(data: bytes) -> None`, `recv() -> list[bytes]` (non-blocking, all pending datagrams).
+Duck type: `send(data: bytes) -> None`, `recv() -> list[bytes]` (non-blocking, all pending datagrams), and
+optionally `recv_timed() -> list[(arrival, bytes)]`: each datagram with the wall-clock time (Unix seconds) at which
+it arrived, or None where the transport cannot tell. A transport whose `stamps_arrivals` is true stamps every
+datagram, so its reader may read late and still act on each datagram as of its arrival (sim.main.run_many).
 """
 
 from __future__ import annotations
 
+import os
 import select
 import socket
+import struct
+import sys
 from collections import deque
+
+# Linux's SO_TIMESTAMPNS (and its control message, SCM_TIMESTAMPNS, the same number), which Python does not name:
+# the kernel stamps each datagram with CLOCK_REALTIME as it arrives, a struct timespec beside it in recvmsg. (For a
+# moment after the first socket of the machine asks, the kernel has not yet turned its stamps on and gives a
+# datagram the time of its read instead: such a datagram acts as late as it is read, as every datagram once did.)
+_SO_TIMESTAMPNS = 35
+# The machines where it is 35 (asm-generic's number); a few other architectures number their options otherwise.
+_STAMP_MACHINES = frozenset(("x86_64", "i686", "i386", "aarch64", "arm64", "armv7l", "armv6l", "riscv64"))
+_TIMESPEC = struct.Struct("@qq")
+_ANC_BYTES = socket.CMSG_SPACE(_TIMESPEC.size)
 
 
 def parse_host_port(text: str) -> tuple[str, int]:
@@ -32,6 +48,13 @@ class UdpTransport:
         self.send_errors = 0
         self._pending = select.poll()
         self._pending.register(self.sock, select.POLLIN)
+        self.stamps_arrivals = False
+        if sys.platform.startswith("linux") and os.uname().machine in _STAMP_MACHINES:
+            try:
+                self.sock.setsockopt(socket.SOL_SOCKET, _SO_TIMESTAMPNS, 1)
+                self.stamps_arrivals = True
+            except OSError:
+                pass  # without the kernel's stamps the simulator reads at every outer tick, as it used to
 
     def fileno(self) -> int:
         return self.sock.fileno()
@@ -44,6 +67,10 @@ class UdpTransport:
             self.send_errors += 1
 
     def recv(self) -> list[bytes]:
+        return [data for _, data in self.recv_timed()]
+
+    def recv_timed(self) -> list[tuple[float | None, bytes]]:
+        """Every pending datagram with its arrival time (Unix seconds, the kernel's stamp; None without one)."""
         # poll(0) before each read, not a read until BlockingIOError: the loop reads at every outer tick (100 Hz),
         # often with nothing waiting, and after a sleep the raise costs ~30-40 us more than the poll then
         # (bench/host_costs.py, `udp_read_nothing_after_sleep_*`).
@@ -54,13 +81,18 @@ class UdpTransport:
             if not events or not events[0][1] & select.POLLIN:  # nothing to read (or only an error, or closed)
                 return out
             try:
-                data, _ = self.sock.recvfrom(65535)
+                data, anc, _, _ = self.sock.recvmsg(65535, _ANC_BYTES)
             except (BlockingIOError, InterruptedError):
                 return out
             except OSError:
                 # A previous sendto's ICMP error surfaces here on Linux; skip it.
                 continue
-            out.append(data)
+            t = None
+            for level, kind, value in anc:
+                if level == socket.SOL_SOCKET and kind == _SO_TIMESTAMPNS and len(value) >= _TIMESPEC.size:
+                    sec, nsec = _TIMESPEC.unpack_from(value)
+                    t = sec + nsec * 1e-9
+            out.append((t, data))
 
     def close(self) -> None:
         self._pending = select.poll()  # watches nothing: a read after close is [], even once the fd number is reused
@@ -84,7 +116,12 @@ class MemoryTransport:
         if self.peer is not None:
             self.peer.inbox.append(bytes(data))
 
+    stamps_arrivals = False  # in lockstep a datagram is read in the step it was sent: no time to tell
+
     def recv(self) -> list[bytes]:
         out = list(self.inbox)
         self.inbox.clear()
         return out
+
+    def recv_timed(self) -> list[tuple[float | None, bytes]]:
+        return [(None, data) for data in self.recv()]

@@ -204,9 +204,10 @@ def _voluntary_switches(pid: int) -> int:
     raise AssertionError("no voluntary_ctxt_switches")
 
 
-def test_one_process_simulates_two_vehicles_on_their_own_ports_with_one_wake_up_per_tick(tmp_path: Path):
+def test_one_process_simulates_two_vehicles_on_their_own_ports_with_one_wake_up_per_telemetry_tick(tmp_path: Path):
     """`--id 2 --id 3`: each vehicle talks on its own port pair with its own system id, is armed alone, and the
-    process wakes once per outer tick for both (100 Hz outer loop: ~100 wake-ups a second, not ~200)."""
+    process wakes once for both whenever their telemetry is due (50 Hz here, the outer loop at 100 Hz: ~50
+    wake-ups a second, not ~100 for every outer tick nor ~200 for every tick of each vehicle)."""
     from sim.testing import Client
     from sim.transport import UdpTransport
 
@@ -247,7 +248,7 @@ def test_one_process_simulates_two_vehicles_on_their_own_ports_with_one_wake_up_
         w0, t0 = _voluntary_switches(proc.pid), time.monotonic()
         time.sleep(2.0)
         rate = (_voluntary_switches(proc.pid) - w0) / (time.monotonic() - t0)
-        assert 60.0 < rate < 140.0, rate  # one sleep per 10 ms outer tick for both vehicles
+        assert 35.0 < rate < 70.0, rate  # one sleep per 20 ms telemetry tick for both vehicles
         proc.send_signal(signal.SIGTERM)
         assert proc.wait(timeout=5.0) == 0
         err = proc.stderr.read()

@@ -32,6 +32,7 @@ from agent.bus import ZenohBus, cmd_key, state_key, status_key, zenoh_config
 from agent.clock import RunClock
 from agent.formation import FormationPlan
 from agent.scenario import load_scenario
+from bench.host_steal import StealWindow
 from bench.scale import flying_formation, rss_mb
 from launcher.launch import sim_argv
 from launcher.supervise import dies_with_this_process
@@ -192,9 +193,11 @@ def flight(scenario_path: Path, seconds: float, agent_argv: list[str] | None = N
             _wait_for(statuses, flying_formation, 10.0, "fly in formation")
             time.sleep(WARMUP_S)
             t0, cpu0, sim0 = time.monotonic(), thread_cpu_ns(agent.pid), thread_cpu_ns(sim_proc.pid)
+            stolen = StealWindow()
             out0 = listener.count
             time.sleep(seconds)
             t1, cpu1, sim1 = time.monotonic(), thread_cpu_ns(agent.pid), thread_cpu_ns(sim_proc.pid)
+            steal_percent = stolen.percent()
             out1 = listener.count
             rss = rss_mb(agent.pid)
             st = _wait_for(statuses, lambda st: st.get("t", 0.0) > clock.now() - 1.0, 2.0, "report its status")
@@ -223,4 +226,4 @@ def flight(scenario_path: Path, seconds: float, agent_argv: list[str] | None = N
             "cpu_percent": round(100.0 * total / wall_ns, 2),
             "cpu_percent_by_thread": {k: round(100.0 * v / wall_ns, 2) for k, v in by_name.most_common()},
             "rss_mb": round(rss, 1), "sim_cpu_percent": round(100.0 * sim_ns / wall_ns, 2),
-            "state_out_hz": round((out1 - out0) / (t1 - t0), 1)}
+            "state_out_hz": round((out1 - out0) / (t1 - t0), 1), "host_steal_percent": steal_percent}

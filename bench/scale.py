@@ -39,6 +39,7 @@ import time
 from pathlib import Path
 
 from agent.formation import FormationPlan
+from bench.host_steal import StealWindow
 from bench.scenario_gen import write
 from bench.sim_kernel import ensure_aot_kernel
 from launcher.argtypes import at_least, positive
@@ -211,10 +212,12 @@ def run(n: int, rate_hz: float, duration_s: float, port_offset: int = 5000, log=
             st0, _ = fleet.snapshot()
             c0 = {pid: cpu_s(pid) for pid in [*agents.values(), *sims.values(), *others]}
             w0 = time.monotonic()
+            stolen = StealWindow()
             wall0 = time.time()
             _sleep_until(fleet, start_t + WINDOW_LEAD_S + duration_s)
             c1 = {pid: cpu_s(pid) for pid in c0}
             w1 = time.monotonic()
+            steal_percent = stolen.percent()
             wall1 = time.time()
             st1, _ = fleet.snapshot()
             rss_a = max(rss_mb(p) for p in agents.values())
@@ -292,6 +295,8 @@ def run(n: int, rate_hz: float, duration_s: float, port_offset: int = 5000, log=
             # that exited meanwhile: a run with fewer than N or any exit is not a whole fleet's figure
             "agents_reporting": len(rates), "exited": len(problems), "in_formation": in_formation,
             "router_cpu_percent": round(sum(cpu[p] for p in others), 2) if others else None,  # in the total
+            # what the VM's host took from this machine's CPUs over the window, % of one core (bench/host_steal.py)
+            "host_steal_percent": steal_percent,
         }
         log("cpu % per agent process: " + ", ".join(f"{name}: {cpu[pid]:.2f}" for name, pid in agents.items()))
         log("cpu % per sim process: " + ", ".join(f"{name}: {cpu[pid]:.2f}" for name, pid in sims.items()))

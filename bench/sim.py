@@ -30,6 +30,7 @@ from pathlib import Path
 
 from pymavlink.dialects.v20 import common as mavlink
 
+from bench.host_steal import StealWindow
 from launcher.argtypes import positive
 from launcher.supervise import dies_with_this_process
 from sim.config import Model, SimConfig
@@ -119,8 +120,10 @@ def real_time(seconds: float, setpoint_hz: float = 50.0, setpoint: str = "positi
             client.command(mavlink.MAV_CMD_DO_SET_MODE, 1, 6, 0)
             _stream(client, 1.0, setpoint_hz, send)
             c0, w0, n0 = _cpu_s(proc.pid), time.monotonic(), len(client.received)
+            stolen = StealWindow()
             _stream(client, seconds, setpoint_hz, send)
             flying = (_cpu_s(proc.pid) - c0) / (time.monotonic() - w0) * 100.0
+            steal_percent = stolen.percent()
             msgs_per_s = (len(client.received) - n0) / (time.monotonic() - w0)
             lp = client.of_type("LOCAL_POSITION_NED")[-1]
             hb = client.of_type("HEARTBEAT")[-1]
@@ -135,7 +138,7 @@ def real_time(seconds: float, setpoint_hz: float = 50.0, setpoint: str = "positi
             transport.sock.close()
     return {"window_s": seconds, "cpu_percent_flying": round(flying, 2), "cpu_percent_idle": round(idle, 2),
             "physics_rate_hz": 1000, "setpoint_rate_hz": setpoint_hz, "setpoint": setpoint,
-            "telemetry_msgs_per_s": round(msgs_per_s)}
+            "telemetry_msgs_per_s": round(msgs_per_s), "host_steal_percent_flying": steal_percent}
 
 
 def _sender(client: Client, setpoint: str):

@@ -32,6 +32,16 @@ def test_inproc_shape(workers):
         assert 0 <= r["coordinator_wait_ms"] < 1e3 * r["wall_seconds"]
 
 
+def test_sim_shape():
+    r = _run("bench.sim", "--seconds", "2", "--setpoint", "attitude")  # (with 1 its free run is still settling)
+    rt = r["real_time"]
+    assert set(rt) == {"window_s", "cpu_percent_flying", "cpu_percent_idle", "physics_rate_hz", "setpoint_rate_hz",
+                       "setpoint", "telemetry_msgs_per_s", "host_steal_percent_flying"}
+    assert rt["cpu_percent_flying"] > 0 and rt["telemetry_msgs_per_s"] > 50  # it flew on its 50 Hz streams
+    assert 0.0 <= rt["host_steal_percent_flying"] <= 100.0 * os.cpu_count()
+    assert r["free_running"]["steps_per_s"] > 0
+
+
 def test_agent_shape():
     r = _run("bench.agent", "--startup-runs", "1", "--quick", "--sections", timeout=180.0)
     for k in ("control_law_us", "state_encode_us", "state_decode_us", "setpoint_encode_us",
@@ -49,7 +59,8 @@ def test_agent_shape():
     for key in ("flight", "flight_tick", "flight_onboard"):
         f = r[key]
         assert set(f) == {"seconds", "parents", "rate_hz", "cpu_percent", "cpu_percent_by_thread", "rss_mb",
-                          "sim_cpu_percent", "state_out_hz"}, key
+                          "sim_cpu_percent", "state_out_hz", "host_steal_percent"}, key
+        assert 0.0 <= f["host_steal_percent"] <= 100.0 * os.cpu_count()
         assert f["sim_cpu_percent"] > 0  # the sim ran 1 kHz physics meanwhile
         assert 40.0 < f["state_out_hz"] < 60.0, key  # its state went out to a listener, one a tick, as in a flight
         assert f["parents"] == 3 and f["seconds"] >= 1.0 and 45.0 < f["rate_hz"] < 55.0 and 0 < f["rss_mb"] < 200
@@ -121,7 +132,8 @@ def test_scale_shape(n, topology, sims_per_process, agents_per_process, pin, onb
                       "formation_error_final_m", "topology", "router_cpu_percent", "sim_kernel",
                       "sims_per_process", "agents_per_process", "agents_reporting", "exited", "pin_cpus",
                       "in_formation", "onboard_agents", "agent_state_intake", "agents_with_zenoh_runtime",
-                      "sim_vehicles_on_kernel"}
+                      "sim_vehicles_on_kernel", "host_steal_percent"}
+    assert 0.0 <= r["host_steal_percent"] <= 100.0 * os.cpu_count()
     # --onboard-agents reached the agents: the tick intake in their scenario. The unit's runtime is in the environment
     # of every agent process of one vehicle, as the launcher starts them (launcher.launch.agent_environment), and of
     # no process of several (--pin-cpus splits a group of 2 over 2 CPUs into two of one)

@@ -39,7 +39,7 @@ import time
 from pathlib import Path
 
 from agent.formation import FormationPlan
-from bench.host_steal import StealWindow
+from bench.host_steal import CLK_TCK, StealWindow
 from bench.scenario_gen import write
 from bench.sim_kernel import ensure_aot_kernel
 from launcher.argtypes import at_least, positive
@@ -51,7 +51,6 @@ from launcher.supervise import Supervisor
 WINDOW_LEAD_S = 0.5
 ROUTER_ABOVE = 16  # --topology auto: a peer mesh up to this many vehicles, one router beyond
 ERROR_S = 2.0
-CLK_TCK = os.sysconf("SC_CLK_TCK")
 
 
 def cpu_s(pid: int) -> float:

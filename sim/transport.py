@@ -102,6 +102,8 @@ class UdpTransport:
 class MemoryTransport:
     """One end of an in-memory datagram pipe; `pair()` gives both ends."""
 
+    stamps_arrivals = False  # in lockstep a datagram is read in the step it was sent: no time to tell
+
     def __init__(self):
         self.inbox: deque[bytes] = deque()
         self.peer: MemoryTransport | None = None
@@ -115,8 +117,6 @@ class MemoryTransport:
     def send(self, data: bytes) -> None:
         if self.peer is not None:
             self.peer.inbox.append(bytes(data))
-
-    stamps_arrivals = False  # in lockstep a datagram is read in the step it was sent: no time to tell
 
     def recv(self) -> list[bytes]:
         out = list(self.inbox)

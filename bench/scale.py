@@ -64,6 +64,11 @@ def has_environment(pid: int, name: str) -> bool:
     return any(e.startswith(name.encode() + b"=") for e in Path(f"/proc/{pid}/environ").read_bytes().split(b"\0"))
 
 
+def worker_threads(pid: int) -> list[str]:
+    """The names of process pid's threads but its main one, sorted (Zenoh's: "net-0", "rx-1", ...)."""
+    return sorted((t / "comm").read_text().strip() for t in Path(f"/proc/{pid}/task").iterdir() if int(t.name) != pid)
+
+
 def rss_mb(pid: int) -> float:
     for line in Path(f"/proc/{pid}/status").read_text().splitlines():
         if line.startswith("VmRSS:"):
@@ -221,6 +226,7 @@ def run(n: int, rate_hz: float, duration_s: float, port_offset: int = 5000, log=
             st1, _ = fleet.snapshot()
             rss_a = max(rss_mb(p) for p in agents.values())
             runtime_set = sum(has_environment(p, "ZENOH_RUNTIME") for p in agents.values())
+            router_threads = [worker_threads(p) for p in others]
             rss_s = max(rss_mb(p) for p in sims.values())
             on_kernel = sims_on_kernel(out / "logs", sim_kernel)
             err = _final_error(fleet, sc, plan, start_t, error_s)
@@ -294,6 +300,8 @@ def run(n: int, rate_hz: float, duration_s: float, port_offset: int = 5000, log=
             # that exited meanwhile: a run with fewer than N or any exit is not a whole fleet's figure
             "agents_reporting": len(rates), "exited": len(problems), "in_formation": in_formation,
             "router_cpu_percent": round(sum(cpu[p] for p in others), 2) if others else None,  # in the total
+            # the router's threads (launcher.launch.router_environment: Zenoh's runtimes handed over to "net")
+            "router_threads": router_threads[0] if router_threads else None,
             # what the VM's host took from this machine's CPUs over the window, % of one core (bench/host_steal.py)
             "host_steal_percent": steal_percent,
         }

@@ -204,6 +204,20 @@ def agent_environment(env: dict[str, str], ids: list[int], inherited: dict[str, 
     return {**env, "ZENOH_RUNTIME": ONE_AGENT_ZENOH_RUNTIME}
 
 
+def router_environment(env: dict[str, str], inherited: dict[str, str] | None = None) -> dict[str, str]:
+    """The variables the launcher's own router (`--router`, `--secure`) is given on top of this process's environment:
+    `env`, and Zenoh's runtimes on one thread (agent.bus.ONE_AGENT_ZENOH_RUNTIME) unless ZENOH_RUNTIME is set already.
+    That router shares this one machine with every vehicle's processes, and on one thread it routes a 32 @ 50 Hz
+    fleet for ~14 % of a core instead of ~19 % (docs/PERFORMANCE.md, twentieth pass). A fleet router on a machine of
+    its own (`formation router`, deploy/formation-router.service) keeps Zenoh's worker threads."""
+    from agent.bus import ONE_AGENT_ZENOH_RUNTIME
+
+    inherited = os.environ if inherited is None else inherited
+    if "ZENOH_RUNTIME" in env or "ZENOH_RUNTIME" in inherited:
+        return env
+    return {**env, "ZENOH_RUNTIME": ONE_AGENT_ZENOH_RUNTIME}
+
+
 def vehicle_cpus(ids: list[int], cpus: list[int]) -> frozenset[int] | None:
     """The CPUs a process serving the vehicles `ids` is confined to with --pin-cpus: vehicle i's is
     cpus[(i - 1) % len(cpus)], so an agent and its sim share one CPU's caches; None (no confinement) when that is
@@ -254,7 +268,7 @@ class MultiProcessFleet:
             argv = [py, "-m", "launcher.cli", "router", "--listen", router_endpoint(self.opts)]
         # Every sample of the fleet passes through it: on one machine with 2N vehicle processes it must not wait
         # behind them (docs/PERFORMANCE-HISTORY.md, fifth pass: 32 vehicles' state age p99 went from seconds to ~50 ms).
-        child = self.sup.spawn("router", argv, env, nice=ROUTER_NICE)
+        child = self.sup.spawn("router", argv, router_environment(env), nice=ROUTER_NICE)
         self.children_by_role["router"].append(child)
         deadline = time.monotonic() + 10.0
         while time.monotonic() < deadline:

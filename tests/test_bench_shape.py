@@ -129,7 +129,7 @@ def test_scale_shape(n, topology, sims_per_process, agents_per_process, pin, onb
     assert r["sim_kernel"] == sim_kernel and r["sim_vehicles_on_kernel"] == n  # what the sims said they ran
     assert set(r) == {"vehicles", "rate_hz", "duration_s", "achieved_rate_hz", "deadline_miss_fraction",
                       "state_age_ms", "e2e_latency_ms", "cpu_percent", "rss_mb", "zenoh_baseline_us",
-                      "formation_error_final_m", "topology", "router_cpu_percent", "sim_kernel",
+                      "formation_error_final_m", "topology", "router_cpu_percent", "router_threads", "sim_kernel",
                       "sims_per_process", "agents_per_process", "agents_reporting", "exited", "pin_cpus",
                       "in_formation", "onboard_agents", "agent_state_intake", "agents_with_zenoh_runtime",
                       "sim_vehicles_on_kernel", "host_steal_percent"}
@@ -148,6 +148,12 @@ def test_scale_shape(n, topology, sims_per_process, agents_per_process, pin, onb
     # the mean CPU by parent count needs an agent per process (a process of two cannot be split)
     assert (r["cpu_percent"]["agent_by_parents"] is None) == (agents_per_process > 1)
     assert r["topology"] == topology and (r["router_cpu_percent"] is None) == (topology == "mesh")
+    # the launcher's router runs Zenoh's runtimes handed over to one (launcher.launch.router_environment): its threads
+    # are that runtime's ("net-0", and "net-1" for its blocking calls), none of the default rx / tx / app / acc pools
+    if topology == "mesh":
+        assert r["router_threads"] is None
+    else:
+        assert "net-0" in r["router_threads"] and all(t.startswith("net-") for t in r["router_threads"])
     assert set(r["achieved_rate_hz"]) == {"min", "p50"} and set(r["state_age_ms"]) == {"p50", "p99", "max"}
     assert set(r["e2e_latency_ms"]) == {"p50", "p99"}
     assert set(r["cpu_percent"]) == {"agent_mean", "sim_mean", "total", "agent_by_parents"}

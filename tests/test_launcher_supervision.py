@@ -152,6 +152,21 @@ def test_an_agent_process_of_one_vehicle_runs_zenoh_on_one_thread_unless_told_ot
     assert env == {"FORMATION_EPOCH": "1.0"}  # the caller's dict is not changed
 
 
+def test_the_launchers_router_runs_zenoh_on_one_thread_unless_told_otherwise():
+    """The router `formation launch --router` starts on this machine gets Zenoh's runtimes on one thread; a
+    ZENOH_RUNTIME of the user's (inherited or handed down) is left as it is. bench.scale's shape test checks the
+    router process's threads."""
+    from agent.bus import ONE_AGENT_ZENOH_RUNTIME
+    from launcher.launch import router_environment
+
+    env = {"FORMATION_EPOCH": "1.0"}
+    assert router_environment(env, inherited={}) == {**env, "ZENOH_RUNTIME": ONE_AGENT_ZENOH_RUNTIME}
+    assert router_environment(env, inherited={"ZENOH_RUNTIME": "()"}) == env
+    mine = {**env, "ZENOH_RUNTIME": "(rx: (worker_threads: 3))"}
+    assert router_environment(mine, inherited={}) == mine
+    assert env == {"FORMATION_EPOCH": "1.0"}
+
+
 def test_spawn_confines_a_child_and_all_its_threads_to_the_given_cpus(tmp_path):
     from launcher.supervise import Supervisor
 

@@ -206,10 +206,11 @@ def agent_environment(env: dict[str, str], ids: list[int], inherited: dict[str, 
 
 def router_environment(env: dict[str, str], inherited: dict[str, str] | None = None) -> dict[str, str]:
     """The variables the launcher's own router (`--router`, `--secure`) is given on top of this process's environment:
-    `env`, and Zenoh's runtimes on one thread (agent.bus.ONE_AGENT_ZENOH_RUNTIME) unless ZENOH_RUNTIME is set already.
-    That router shares this one machine with every vehicle's processes, and on one thread it routes a 32 @ 50 Hz
-    fleet for ~14 % of a core instead of ~19 % (docs/PERFORMANCE.md, twentieth pass). A fleet router on a machine of
-    its own (`formation router`, deploy/formation-router.service) keeps Zenoh's worker threads."""
+    `env`, and Zenoh's runtimes handed over to one, of one worker thread (agent.bus.ONE_AGENT_ZENOH_RUNTIME), unless
+    ZENOH_RUNTIME is set already. That router shares this one machine with every vehicle's processes, and so it
+    routes a 32 @ 50 Hz fleet for ~14 % of a core instead of ~19 % (docs/PERFORMANCE.md, twentieth pass). A fleet
+    router on a machine of its own (`formation router`, deploy/formation-router.service) keeps Zenoh's worker
+    threads."""
     from agent.bus import ONE_AGENT_ZENOH_RUNTIME
 
     inherited = os.environ if inherited is None else inherited

@@ -152,8 +152,8 @@ def test_an_agent_process_of_one_vehicle_runs_zenoh_on_one_thread_unless_told_ot
     assert env == {"FORMATION_EPOCH": "1.0"}  # the caller's dict is not changed
 
 
-def test_the_launchers_router_runs_zenoh_on_one_thread_unless_told_otherwise():
-    """The router `formation launch --router` starts on this machine gets Zenoh's runtimes on one thread; a
+def test_the_launchers_router_runs_zenoh_on_one_runtime_unless_told_otherwise():
+    """The router `formation launch --router` starts on this machine gets Zenoh's runtimes handed over to one; a
     ZENOH_RUNTIME of the user's (inherited or handed down) is left as it is. bench.scale's shape test checks the
     router process's threads."""
     from agent.bus import ONE_AGENT_ZENOH_RUNTIME

@@ -256,7 +256,6 @@ class ZenohBus:
         self.pub_status_urgent = session.declare_publisher(
             status_key(fleet, vid), congestion_control=cc.DROP, express=True,
             priority=zenoh.Priority.INTERACTIVE_HIGH)
-        self.token = session.liveliness().declare_token(alive_key(fleet, vid))
         self.subs = []
         self._pumps: list[threading.Thread] = []
         self._rings: list[tuple[int, object]] = []  # state_intake "tick": (parent, its ring), emptied by drain_states
@@ -286,6 +285,9 @@ class ZenohBus:
         self._clock_replies: deque[tuple[int, float, bytes, float]] = deque(maxlen=64)
         self.clock_queryable = session.declare_queryable(
             clock_key(fleet, vid), zenoh.handlers.Callback(self._on_clock_query, indirect=False))
+        # Declared last: a session's declarations reach the others in order, so whoever sees this vehicle alive
+        # also knows its queryables (a late joiner's lastcmd query sent on the token alone found none, once in CI).
+        self.token = session.liveliness().declare_token(alive_key(fleet, vid))
         for t in self._pumps:
             t.start()
 

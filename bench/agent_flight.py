@@ -33,7 +33,7 @@ from agent.clock import RunClock
 from agent.formation import FormationPlan
 from agent.scenario import load_scenario
 from bench.host_steal import StealWindow
-from bench.scale import flying_formation, rss_mb
+from bench.scale import flying_formation, rss_mb, thread_cpu_ns
 from launcher.launch import sim_argv
 from launcher.supervise import dies_with_this_process
 from sim.ports import free_udp_port
@@ -56,25 +56,6 @@ def unit_environment(name: str, unit: Path = AGENT_UNIT) -> str | None:
             if sep and key == name:
                 value = val
     return value
-
-
-def thread_cpu_ns(pid: int) -> dict[int, tuple[str, int]]:
-    """tid -> (thread name, CPU ns so far) of every thread of pid. The main thread is named "main", and the other
-    threads that Python started "python": on Linux they keep the process's name (python, python3, python3.11:
-    whatever the interpreter was started as), where Zenoh's are named by their runtime (rx-0, net-0, ...)."""
-    try:
-        proc_name = Path(f"/proc/{pid}/comm").read_text().strip()
-    except OSError:
-        return {}
-    out = {}
-    for task in Path(f"/proc/{pid}/task").iterdir():
-        try:
-            ns = int((task / "schedstat").read_text().split()[0])
-            name = "main" if int(task.name) == pid else (task / "comm").read_text().strip()
-        except (OSError, ValueError, IndexError):
-            continue  # a thread that ended meanwhile
-        out[int(task.name)] = ("python" if name == proc_name else name, ns)
-    return out
 
 
 def onboard_environment() -> dict[str, str]:

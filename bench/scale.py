@@ -64,9 +64,28 @@ def has_environment(pid: int, name: str) -> bool:
     return any(e.startswith(name.encode() + b"=") for e in Path(f"/proc/{pid}/environ").read_bytes().split(b"\0"))
 
 
+def thread_cpu_ns(pid: int) -> dict[int, tuple[str, int]]:
+    """tid -> (thread name, CPU ns so far) of every thread of pid. The main thread is named "main", and the other
+    threads that Python started "python": on Linux they keep the process's name (python, python3, python3.11:
+    whatever the interpreter was started as), where Zenoh's are named by their runtime (rx-0, net-0, ...)."""
+    try:
+        proc_name = Path(f"/proc/{pid}/comm").read_text().strip()
+    except OSError:
+        return {}
+    out = {}
+    for task in Path(f"/proc/{pid}/task").iterdir():
+        try:
+            ns = int((task / "schedstat").read_text().split()[0])
+            name = "main" if int(task.name) == pid else (task / "comm").read_text().strip()
+        except (OSError, ValueError, IndexError):
+            continue  # a thread that ended meanwhile
+        out[int(task.name)] = ("python" if name == proc_name else name, ns)
+    return out
+
+
 def worker_threads(pid: int) -> list[str]:
     """The names of process pid's threads but its main one, sorted (Zenoh's: "net-0", "rx-1", ...)."""
-    return sorted((t / "comm").read_text().strip() for t in Path(f"/proc/{pid}/task").iterdir() if int(t.name) != pid)
+    return sorted(name for tid, (name, _) in thread_cpu_ns(pid).items() if tid != pid)
 
 
 def rss_mb(pid: int) -> float:
@@ -226,7 +245,7 @@ def run(n: int, rate_hz: float, duration_s: float, port_offset: int = 5000, log=
             st1, _ = fleet.snapshot()
             rss_a = max(rss_mb(p) for p in agents.values())
             runtime_set = sum(has_environment(p, "ZENOH_RUNTIME") for p in agents.values())
-            router_threads = [worker_threads(p) for p in others]
+            router_threads = worker_threads(others[0]) if others else None
             rss_s = max(rss_mb(p) for p in sims.values())
             on_kernel = sims_on_kernel(out / "logs", sim_kernel)
             err = _final_error(fleet, sc, plan, start_t, error_s)
@@ -301,7 +320,7 @@ def run(n: int, rate_hz: float, duration_s: float, port_offset: int = 5000, log=
             "agents_reporting": len(rates), "exited": len(problems), "in_formation": in_formation,
             "router_cpu_percent": round(sum(cpu[p] for p in others), 2) if others else None,  # in the total
             # the router's threads (launcher.launch.router_environment: Zenoh's runtimes handed over to "net")
-            "router_threads": router_threads[0] if router_threads else None,
+            "router_threads": router_threads,
             # what the VM's host took from this machine's CPUs over the window, % of one core (bench/host_steal.py)
             "host_steal_percent": steal_percent,
         }

@@ -196,12 +196,7 @@ def agent_environment(env: dict[str, str], ids: list[int], inherited: dict[str, 
     """The variables an agent process of the vehicles `ids` is given on top of this process's environment
     (`inherited`, default os.environ): `env`, and for one vehicle the onboard unit's ZENOH_RUNTIME (Zenoh's runtimes
     on one thread, agent.bus.ONE_AGENT_ZENOH_RUNTIME), unless ZENOH_RUNTIME is set already (the user's wins)."""
-    from agent.bus import ONE_AGENT_ZENOH_RUNTIME
-
-    inherited = os.environ if inherited is None else inherited
-    if len(ids) != 1 or "ZENOH_RUNTIME" in env or "ZENOH_RUNTIME" in inherited:
-        return env
-    return {**env, "ZENOH_RUNTIME": ONE_AGENT_ZENOH_RUNTIME}
+    return _with_one_zenoh_runtime(env, inherited) if len(ids) == 1 else env
 
 
 def router_environment(env: dict[str, str], inherited: dict[str, str] | None = None) -> dict[str, str]:
@@ -211,6 +206,12 @@ def router_environment(env: dict[str, str], inherited: dict[str, str] | None = N
     routes a 32 @ 50 Hz fleet for ~14 % of a core instead of ~19 % (docs/PERFORMANCE.md, twentieth pass). A fleet
     router on a machine of its own (`formation router`, deploy/formation-router.service) keeps Zenoh's worker
     threads."""
+    return _with_one_zenoh_runtime(env, inherited)
+
+
+def _with_one_zenoh_runtime(env: dict[str, str], inherited: dict[str, str] | None) -> dict[str, str]:
+    """`env` with agent.bus.ONE_AGENT_ZENOH_RUNTIME, unless ZENOH_RUNTIME is in it or in `inherited` (default
+    os.environ) already: the user's wins."""
     from agent.bus import ONE_AGENT_ZENOH_RUNTIME
 
     inherited = os.environ if inherited is None else inherited

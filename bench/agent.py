@@ -22,6 +22,8 @@ Host costs (`host_us`: "syscall", "udp_send_recv", "thread_wake", "udp_read_[not
 "_eagain"): what this machine charges for a trivial system call, a loopback datagram sent and read back, a
 hand-over between two threads, and the link's read after a tick's sleep, of one datagram or of none
 (bench/host_costs.py); with `tick_cpu_us`, what an agent's CPU on this machine is made of besides its Python.
+`host_speed`: this host's interpreter and compiled-code speed before the first micro-benchmark and after the last
+flight (bench/host_speed.py): a fixed yardstick, where the control law changes with our code.
 
 Start-up to first setpoint, defined as: a restarted agent of an airborne vehicle. A real `formation-sim`
 process (1 kHz physics, real time) is armed, taken off and left hovering in Hold by this benchmark; the fleet
@@ -61,6 +63,7 @@ from agent.formation import FormationPlan
 from agent.scenario import load_scenario
 from bench.agent_flight import flight, onboard_environment
 from bench.host_costs import host_costs, median_us
+from bench.host_speed import SpeedWindow
 from bench.scenario_gen import write
 from launcher.argtypes import at_least
 from launcher.launch import sim_argv
@@ -337,6 +340,7 @@ def main(argv=None) -> int:
 
 
 def _measure(a) -> dict:
+    speed = SpeedWindow()
     with tempfile.TemporaryDirectory() as d:
         path = Path(d) / "bench8.toml"
         fleet = f"benchagent{os.getpid()}"
@@ -358,6 +362,7 @@ def _measure(a) -> dict:
     res["startup_to_first_setpoint_s"] = round(statistics.median(r["to_first_setpoint_s"] for r in runs), 3)
     res["startup_to_first_mavlink_s"] = round(statistics.median(r["to_first_mavlink_s"] for r in runs), 3)
     res["startup_runs"] = [round(r["to_first_setpoint_s"], 3) for r in runs]
+    res["host_speed"] = speed.result()  # before the first micro-benchmark and after the last flight
     return res
 
 

@@ -10,7 +10,8 @@ mean wait for the children after its own round: the cost of an uneven split and 
 `--kernel` chooses what runs the simulator's inner loop (sim.kernel): "numba" (its JIT; the default when numba is
 importable, unless FORMATION_SIM_NUMBA=0), "aot" (the module compiled ahead of time, sim.kernel_aot; built first
 if missing) or "python". `--no-numba` and `--aot` are the older spellings of the last two. The one-off compile /
-load is done before the clock starts and reported as "kernel_load_s"; "kernel" says what ran.
+load is done before the clock starts and reported as "kernel_load_s"; "kernel" says what ran. "host_speed": how fast
+this host ran interpreted Python and compiled code just before and just after the timed run (bench/host_speed.py).
 """
 
 from __future__ import annotations
@@ -23,6 +24,7 @@ import time
 from pathlib import Path
 
 from agent.scenario import load_scenario
+from bench.host_speed import SpeedWindow
 from bench.scenario_gen import write
 from bench.sim_kernel import ensure_aot_kernel
 from launcher.argtypes import at_least, positive
@@ -53,16 +55,18 @@ def run(n: int, duration_s: float, rate_hz: float, sim_kernel: str | None = None
         sc = load_scenario(path)
         fleet = make_fleet(sc, path, workers=workers)
         try:
+            speed = SpeedWindow()
             t0_sim = fleet.now()
             w0 = time.perf_counter()
             Sequencer(sc, fleet, poll_s=0.1).run()
             wall = time.perf_counter() - w0
+            host_speed = speed.result()
             sim = fleet.now() - t0_sim
         finally:
             fleet.close()
     res = {"vehicles": n, "sim_seconds": round(sim, 2), "wall_seconds": round(wall, 3),
            "realtime_factor": round(sim / wall, 2), "kernel": kernel.BACKEND,
-           "kernel_load_s": round(load_s, 3), "workers": getattr(fleet, "workers", 1)}
+           "kernel_load_s": round(load_s, 3), "workers": getattr(fleet, "workers", 1), "host_speed": host_speed}
     if res["workers"] > 1:  # how evenly the work was split: each worker's rounds, and the coordinator's waits
         res["worker_round_ms"] = [round(1e3 * b / max(1, fleet.rounds), 3) for b in fleet.busy_s]
         res["coordinator_wait_ms"] = round(1e3 * fleet.wait_s / max(1, fleet.rounds), 3)

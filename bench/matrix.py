@@ -246,6 +246,13 @@ def report(path: Path, figure: Path | None) -> str:
         for (n, _hz, topo, k, _ka), v in sorted(three.items()):
             if v:
                 lines.append(f"| {n} | {topo} | {k} | {len(v)} | {statistics.median(v):.2f} |")
+    # The host's speed in these runs (bench/host_speed.py; rows from before the twenty-first pass have none).
+    speeds = [r["result"]["host_speed"]["before"] for r in ok if "host_speed" in r["result"]]
+    if speeds:
+        lines += [""] + [f"host speed before the runs' windows ({len(speeds)} runs), {k}: median "
+                         f"{statistics.median(x[k] for x in speeds):.1f}, {min(x[k] for x in speeds):.1f}-"
+                         f"{max(x[k] for x in speeds):.1f}"
+                         for k in ("python_loop_ns", "python_memory_ns", "sha256_ns_per_kib")]
     errors = [r for r in rows if "error" in r]
     loads = [r["load1"] for r in rows]
     lines += ["", f"runs: {len(rows)} ({len(errors)} failed); 1-min load before a run: median "

@@ -24,6 +24,9 @@ Figures (all over the window):
 - in_formation: vehicles whose last status at the window's end shows them flying the formation (phase FORMATION,
   not degraded, no failsafe). Below N, the other figures are not a working fleet's: a saturated machine keeps the
   agents' rate and the age of the samples that do arrive while others are dropped, and agents hold for lost parents.
+- host_steal_percent: what the VM's host took from this machine's CPUs over the window (bench/host_steal.py);
+  host_speed: how fast this host ran interpreted Python and compiled code just before and just after the window
+  (bench/host_speed.py), to read the run against the hour it ran in.
 """
 
 from __future__ import annotations
@@ -39,6 +42,7 @@ import time
 from pathlib import Path
 
 from agent.formation import FormationPlan
+from bench.host_speed import SpeedWindow
 from bench.host_steal import CLK_TCK, StealWindow
 from bench.scenario_gen import write
 from bench.sim_kernel import ensure_aot_kernel
@@ -232,6 +236,7 @@ def run(n: int, rate_hz: float, duration_s: float, port_offset: int = 5000, log=
             agents = {c.name: c.pid for c in fleet.children_by_role["agent"]}
             sims = {c.name: c.pid for c in fleet.children_by_role["sim"]}
             others = [c.pid for c in fleet.children_by_role["router"]]  # its routing is the fleet's cost too
+            speed = SpeedWindow()  # ~0.1 s of this process's CPU, just before the window and just after it
             st0, _ = fleet.snapshot()
             c0 = {pid: cpu_s(pid) for pid in [*agents.values(), *sims.values(), *others]}
             w0 = time.monotonic()
@@ -243,6 +248,7 @@ def run(n: int, rate_hz: float, duration_s: float, port_offset: int = 5000, log=
             steal_percent = stolen.percent()
             wall1 = time.time()
             st1, _ = fleet.snapshot()
+            host_speed = speed.result()
             rss_a = max(rss_mb(p) for p in agents.values())
             runtime_set = sum(has_environment(p, "ZENOH_RUNTIME") for p in agents.values())
             router_threads = worker_threads(others[0]) if others else None
@@ -323,6 +329,8 @@ def run(n: int, rate_hz: float, duration_s: float, port_offset: int = 5000, log=
             "router_threads": router_threads,
             # what the VM's host took from this machine's CPUs over the window, % of one core (bench/host_steal.py)
             "host_steal_percent": steal_percent,
+            # the host's interpreter and compiled-code speed, before and after the window (bench/host_speed.py)
+            "host_speed": host_speed,
         }
         log("cpu % per agent process: " + ", ".join(f"{name}: {cpu[pid]:.2f}" for name, pid in agents.items()))
         log("cpu % per sim process: " + ", ".join(f"{name}: {cpu[pid]:.2f}" for name, pid in sims.items()))

@@ -19,10 +19,32 @@ def _run(*args: str, timeout: float = 60.0, env: dict[str, str] | None = None) -
     return json.loads(out.stdout.strip().splitlines()[-1])
 
 
+def _assert_speed(probe: dict) -> None:
+    """One bench.host_speed probe: both figures, in ns, positive and finite (no timing asserted)."""
+    assert set(probe) == {"python_loop_ns", "python_memory_ns", "sha256_ns_per_kib"}, probe
+    assert all(isinstance(v, float) and 0.0 < v < 1e9 for v in probe.values()), probe
+
+
+def _assert_speed_window(r: dict) -> None:
+    """A benchmark's `host_speed`: the probe taken before its measured window and after it."""
+    assert set(r["host_speed"]) == {"before", "after"}
+    _assert_speed(r["host_speed"]["before"])
+    _assert_speed(r["host_speed"]["after"])
+
+
+def test_host_speed_shape():
+    _assert_speed(_run("bench.host_speed"))
+    out = subprocess.run([sys.executable, "-m", "bench.host_speed"], cwd=ROOT, capture_output=True, text=True,
+                         timeout=60)
+    assert out.returncode == 0 and out.stdout.startswith("interpreted Python: ") and " ns a KiB" in out.stdout
+    assert " ns a random read of 32 MB" in out.stdout
+
+
 @pytest.mark.parametrize("workers", [1, 2])
 def test_inproc_shape(workers):
     r = _run("bench.inproc", "--vehicles", "2", "--duration", "1", "--no-numba", "--workers", str(workers))
-    assert set(r) >= {"vehicles", "sim_seconds", "wall_seconds", "realtime_factor", "kernel", "workers"}
+    assert set(r) >= {"vehicles", "sim_seconds", "wall_seconds", "realtime_factor", "kernel", "workers", "host_speed"}
+    _assert_speed_window(r)
     assert r["vehicles"] == 2 and r["kernel"] == "python" and r["sim_seconds"] > 1.0 and r["workers"] == workers
     if workers == 1:
         assert "worker_round_ms" not in r and "coordinator_wait_ms" not in r
@@ -53,6 +75,7 @@ def test_agent_shape():
                                  "udp_read_after_sleep_eagain", "udp_read_nothing_after_sleep_polled",
                                  "udp_read_nothing_after_sleep_eagain"}
     assert all(isinstance(v, float) and v > 0 for v in r["host_us"].values())
+    _assert_speed_window(r)
     # one agent flew in formation on its three parents' states, and its threads' CPU adds up; three times: its
     # states taken by a pump thread per parent (the default), by the control loop at its tick, and that with the
     # onboard unit's environment
@@ -132,8 +155,9 @@ def test_scale_shape(n, topology, sims_per_process, agents_per_process, pin, onb
                       "formation_error_final_m", "topology", "router_cpu_percent", "router_threads", "sim_kernel",
                       "sims_per_process", "agents_per_process", "agents_reporting", "exited", "pin_cpus",
                       "in_formation", "onboard_agents", "agent_state_intake", "agents_with_zenoh_runtime",
-                      "sim_vehicles_on_kernel", "host_steal_percent"}
+                      "sim_vehicles_on_kernel", "host_steal_percent", "host_speed"}
     assert 0.0 <= r["host_steal_percent"] <= 100.0 * os.cpu_count()
+    _assert_speed_window(r)
     # --onboard-agents reached the agents: the tick intake in their scenario. The unit's runtime is in the environment
     # of every agent process of one vehicle, as the launcher starts them (launcher.launch.agent_environment), and of
     # no process of several (--pin-cpus splits a group of 2 over 2 CPUs into two of one)
@@ -185,3 +209,23 @@ def test_matrix_report_keys_onboard_agents_and_compiled_sims_apart(tmp_path, cap
     table = [line for line in capsys.readouterr().out.splitlines() if line.startswith("| 16 | 100 |")]
     assert [line.split(" | ")[2] for line in table] == ["mesh", "mesh, aot sims", "mesh, onboard agents"]
     assert "/ 123.4 |" in table[1] and fig.stat().st_size > 10_000
+
+
+def test_matrix_report_gives_the_host_speed_of_the_runs_that_have_it(tmp_path, capsys):
+    from bench import matrix
+
+    rows = [json.loads(line) for line in (ROOT / "bench/results/perf-session17-matrix.jsonl").read_text().splitlines()]
+    old = next(r for r in rows if r["bench"] == "inproc")
+    runs = [old]
+    for loop_ns in (400.0, 100.0, 250.0):  # newer rows: the probe before the window (and after it)
+        r = json.loads(json.dumps(old))
+        probe = {"python_loop_ns": loop_ns, "python_memory_ns": loop_ns / 2, "sha256_ns_per_kib": 2 * loop_ns}
+        r["result"]["host_speed"] = {"before": probe, "after": probe}
+        runs.append(r)
+    f = tmp_path / "rows.jsonl"
+    f.write_text("".join(json.dumps(r) + "\n" for r in runs))
+    assert matrix.main(["report", str(f)]) == 0
+    out = [line for line in capsys.readouterr().out.splitlines() if line.startswith("host speed")]
+    assert out == ["host speed before the runs' windows (3 runs), python_loop_ns: median 250.0, 100.0-400.0",
+                   "host speed before the runs' windows (3 runs), python_memory_ns: median 125.0, 50.0-200.0",
+                   "host speed before the runs' windows (3 runs), sha256_ns_per_kib: median 500.0, 200.0-800.0"]

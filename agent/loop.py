@@ -25,7 +25,7 @@ from agent.mavlink_link import AUTO_LOITER, OFFBOARD, MavlinkLink
 from agent.neighbours import NeighbourTable
 from agent.phases import AIRBORNE, GROUND, OFFBOARD_RETRY_S, PRESTREAM_S, TAKEOFF_TIMEOUT_S, Phase
 from agent.probe import LatencyProbe
-from agent.scenario import Scenario
+from agent.scenario import Scenario, parents_first
 
 STATUS_PERIOD_S = 0.5
 HOLD_DAMPING_PER_S = 1.0  # hold setpoint: a = -k v, m/s^2 per m/s
@@ -583,18 +583,32 @@ class Agent:
             pass
 
 
-def run_agents(agents: list[Agent], stop: Callable[[], bool], max_ticks: int | None = None) -> None:
+def tick_phase_s(sc: Scenario, vid: int) -> float | None:
+    """Where in each control period vehicle `vid` ticks on the run clock's grid ([comms] tick_stagger_ms: its rank in
+    parents-first order times the stagger, modulo the period), or None: from its own start (tick_stagger_ms = 0)."""
+    stagger_s = sc.comms.tick_stagger_ms * 1e-3
+    if stagger_s <= 0.0:
+        return None
+    return math.fmod(parents_first(sc).index(vid) * stagger_s, 1.0 / sc.control.rate_hz)
+
+
+def run_agents(agents: list[Agent], stop: Callable[[], bool], max_ticks: int | None = None,
+               phase_s: float | None = None) -> None:
     """Tick the agents on the absolute deadlines of their (one) run clock and period until stop() is true.
 
     One agent is a vehicle's process; several (`formation-agent --id A --id B ...`, a simulation of many vehicles
     on one machine) tick back to back at each deadline, each with its own bus and link, and each records its own
     lateness: the later ones in the round also wait for the earlier ones' ticks. A round that overran whole periods
-    counts them as every agent's deadline misses and does not burst to catch up."""
+    counts them as every agent's deadline misses and does not burst to catch up. The deadlines start at the clock's
+    now, or, with `phase_s`, on the run clock's grid at phase_s into each period (tick_phase_s)."""
     first = agents[0]
     period, clock = first.period_s, first.clock
     if any(a.period_s != period or a.clock is not clock for a in agents):
         raise ValueError("agents ticked together need one clock and one control period")
     t_next = clock.now()
+    if phase_s is not None:  # the first grid point at or after now: every process of the run agrees on the grid
+        t_next = phase_s + math.ceil((t_next - phase_s) / period) * period
+        clock.sleep_until(t_next)
     while not stop():
         late = clock.now() - t_next
         if late >= period:

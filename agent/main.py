@@ -8,7 +8,8 @@ process): repeat --id, and give --mavlink and --zenoh once per --id, in the same
 keeps its own MAVLink link, keys, liveliness token and queryables, as in a process of its own; agents given the same
 Zenoh config (no --zenoh: the scenario's [network]) share one Zenoh session, those given different files (a
 certificate per vehicle) have one each. They share the process's wake-ups (they tick back to back at each deadline,
-agent.loop.run_agents) and Zenoh's runtime threads.
+agent.loop.run_agents) and Zenoh's runtime threads. With [comms] tick_stagger_ms > 0 the deadlines are on the run
+clock's grid at the phase of the process's first vehicle in parents-first order, and its vehicles tick in that order.
 
 Bad input: one line on stderr, exit status 2 (no traceback). A resource that cannot be opened (MAVLink
 port in use, Zenoh endpoint) -> one line, exit 1. SIGINT / SIGTERM: the airborne vehicle is handed to
@@ -82,9 +83,10 @@ def main(argv: list[str] | None = None) -> int:
     import zenoh
 
     from agent.bus import ZenohBus, zenoh_config, zenoh_error_text
-    from agent.loop import Agent, run_agents, shutdown_agents
+    from agent.loop import Agent, run_agents, shutdown_agents, tick_phase_s
     from agent.mavlink_link import MavlinkLink, link_frame_options
     from agent.mavlink_transport import default_url, open_transport
+    from agent.scenario import parents_first
 
     # One Zenoh config per distinct --zenoh file (None: the scenario's [network]), and one session per config:
     # agents given one config share a session, as Zenoh intends one per process (a sample for several of them
@@ -133,8 +135,14 @@ def main(argv: list[str] | None = None) -> int:
             bus = ZenohBus(session, sc.fleet, vehicle.id, [e.parent for e in sc.parents(vehicle.id)], clock,
                            state_intake=sc.comms.state_intake)
             agents.append(Agent(sc, vehicle.id, bus, clock, link, on_exit=args.on_exit))
+        # [comms] tick_stagger_ms: the process ticks at the phase of its first vehicle in parents-first order, and its
+        # vehicles in that order, as the lockstep fleet ticks them.
+        phases = {a.vid: tick_phase_s(sc, a.vid) for a in agents}
+        order = {vid: i for i, vid in enumerate(parents_first(sc))}
+        if phases[agents[0].vid] is not None:
+            agents.sort(key=lambda a: order[a.vid])
         try:
-            run_agents(agents, stopped)
+            run_agents(agents, stopped, phase_s=phases[agents[0].vid])
         finally:
             # From here the process must end, whatever a library does in its close. (An agent once stayed
             # in a futex wait after SIGTERM; that was its signal handler, deadlocked before this point, and

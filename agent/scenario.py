@@ -79,6 +79,27 @@ class Comms:
     # comes (state age = the transport's delay), or "tick", taken by the control loop at its tick (no thread per
     # parent, ~0.5 % of a core less onboard; the age then includes the wait for the tick).
     state_intake: str = "arrival"
+    # When each agent ticks within its period. 0: from its own start (an unrelated phase per process, so a child
+    # uses a parent's state after a wait of anything up to a period). > 0: on the shared run clock's grid, the
+    # vehicle of rank r in `parents_first` order at r x tick_stagger_ms modulo the period, so a child ticks that
+    # many ms after the parents ranked just before it and uses their states of the same period (loop.tick_phase_s).
+    tick_stagger_ms: float = 0.0
+
+
+def parents_first(sc) -> list[int]:
+    """Vehicle ids in an order that puts parents before their children wherever the digraph allows (Kahn's algorithm,
+    ties by scenario order; in a cycle, the vehicle with the fewest parents still to come goes next)."""
+    ids = [v.id for v in sc.vehicles]
+    parents = {vid: {e.parent for e in sc.parents(vid)} for vid in ids}
+    done: set[int] = set()
+    out: list[int] = []
+    while len(out) < len(ids):
+        todo = [vid for vid in ids if vid not in done]
+        ready = [vid for vid in todo if parents[vid] <= done]
+        nxt = ready[0] if ready else min(todo, key=lambda vid: len(parents[vid] - done))
+        out.append(nxt)
+        done.add(nxt)
+    return out
 
 
 @dataclass(frozen=True)
@@ -544,7 +565,8 @@ def _comms(r: _Reader | None) -> Comms:
                 lost_after=r.number("lost_after", d.lost_after, positive=True),
                 lost_action=r.string("lost_action", d.lost_action, choices=LOST_ACTIONS),
                 max_clock_offset_ms=r.number("max_clock_offset_ms", d.max_clock_offset_ms, positive=True),
-                state_intake=r.string("state_intake", d.state_intake, choices=STATE_INTAKES))
+                state_intake=r.string("state_intake", d.state_intake, choices=STATE_INTAKES),
+                tick_stagger_ms=r.number("tick_stagger_ms", d.tick_stagger_ms, nonneg=True))
     if out.stale_after is not None and out.stale_after > out.lost_after:
         raise r.fail("stale_after", f"must not exceed lost_after ({out.lost_after:g} s)")
     r.done()

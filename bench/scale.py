@@ -24,6 +24,8 @@ Figures (all over the window):
 - in_formation: vehicles whose last status at the window's end shows them flying the formation (phase FORMATION,
   not degraded, no failsafe). Below N, the other figures are not a working fleet's: a saturated machine keeps the
   agents' rate and the age of the samples that do arrive while others are dropped, and agents hold for lost parents.
+- tick_stagger_ms: the agents' [comms] tick_stagger_ms as flown (`--tick-stagger-ms`; by default the launcher's,
+  parents first 1 ms apart; 0: each agent from its own start).
 - host_steal_percent: what the VM's host took from this machine's CPUs over the window (bench/host_steal.py);
   host_speed: how fast this host ran interpreted Python and compiled code just before and just after the window
   (bench/host_speed.py), to read the run against the hour it ran in.
@@ -176,7 +178,7 @@ def topology_for(n: int, topology: str = "auto") -> str:
 def run(n: int, rate_hz: float, duration_s: float, port_offset: int = 5000, log=None,
         error_s: float = ERROR_S, topology: str = "auto", keep_logs: str | None = None,
         sim_kernel: str = "python", sims_per_process: int = 1, pin_cpus: bool = False,
-        agents_per_process: int = 1, onboard_agents: bool = False) -> dict:
+        agents_per_process: int = 1, onboard_agents: bool = False, tick_stagger_ms: float | None = None) -> dict:
     log = log or (lambda msg: None)
     topology = topology_for(n, topology)
     if sim_kernel == "numba":
@@ -197,6 +199,8 @@ def run(n: int, rate_hz: float, duration_s: float, port_offset: int = 5000, log=
         comms = {"max_clock_offset_ms": 1000.0}
         if onboard_agents:  # the onboard unit's settings: the states taken at the tick (so their age is taken there)
             comms["state_intake"] = "tick"
+        if tick_stagger_ms is not None:  # [comms] tick_stagger_ms; None: the launcher's (parents first, 1 ms apart)
+            comms["tick_stagger_ms"] = tick_stagger_ms
         write(src, n, rate_hz=rate_hz, duration_s=WINDOW_LEAD_S + duration_s + error_s + 1.0, fleet=fleet_name,
               comms=comms)
         # The launcher's --router: the run's scenario then makes every session a client of that router.
@@ -318,6 +322,7 @@ def run(n: int, rate_hz: float, duration_s: float, port_offset: int = 5000, log=
             "sims_per_process": sims_per_process, "agents_per_process": agents_per_process, "pin_cpus": pin_cpus,
             # what the agents ran with: their scenario's intake, and how many had the unit's Zenoh runtime
             "onboard_agents": onboard_agents, "agent_state_intake": sc.comms.state_intake,
+            "tick_stagger_ms": sc.comms.tick_stagger_ms,
             "agents_with_zenoh_runtime": runtime_set,
             # simulated vehicles whose sim process said it runs that kernel (its first stderr lines)
             "sim_vehicles_on_kernel": on_kernel,
@@ -419,6 +424,9 @@ def main(argv=None) -> int:
     ap.add_argument("--pin-cpus", action="store_true", help="vehicle i's agent and sim on CPU (i - 1) mod CPUs")
     ap.add_argument("--onboard-agents", action="store_true",
                     help="the agents as the onboard unit runs them: state_intake \"tick\" and its ZENOH_RUNTIME")
+    ap.add_argument("--tick-stagger-ms", type=at_least(0.0, float), default=None, metavar="MS",
+                    help="the scenario's [comms] tick_stagger_ms (default: the launcher's, parents first 1 ms apart; "
+                    "0: each agent ticks from its own start)")
     ap.add_argument("--json", action="store_true")
     a = ap.parse_args(argv)
     try:
@@ -426,7 +434,8 @@ def main(argv=None) -> int:
                   log=None if a.json else (lambda m: print(f"[bench.scale] {m}", file=sys.stderr, flush=True)),
                   error_s=a.error_s, topology=a.topology, keep_logs=a.keep_logs, sim_kernel=a.sim_kernel,
                   sims_per_process=a.sims_per_process, pin_cpus=a.pin_cpus,
-                  agents_per_process=a.agents_per_process, onboard_agents=a.onboard_agents)
+                  agents_per_process=a.agents_per_process, onboard_agents=a.onboard_agents,
+                  tick_stagger_ms=a.tick_stagger_ms)
     except LaunchError as e:  # refused before anything started
         print(f"bench.scale: {e}", file=sys.stderr)
         return 2

@@ -34,6 +34,10 @@ MAX_ID = MAX_VEHICLE_ID
 # (Supervisor.stop); a deployed agent is not its child.
 AGENT_DEATH_SIGNAL = signal.SIGKILL
 ROUTER_PORT = 7447  # --router: Zenoh's default router port (+ --port-offset)
+# A multi-process run's agents tick parents first, this many ms of wall time apart ([comms] tick_stagger_ms, in run
+# clock ms: x --speed), unless the scenario sets it: on one machine a parent's state reaches its children within a
+# fraction of a millisecond, so each child uses its parents' states of the same period (docs/PERFORMANCE.md, "Scale").
+LAUNCH_TICK_STAGGER_WALL_MS = 1.0
 # --router on one machine: the router's priority (nice, and its session's autogroup). Nice -10 is ~9x the weight of
 # a default session; the router needs 10-15 % of a core at 32 vehicles @ 50 Hz, so it takes no more than it uses.
 ROUTER_NICE = -10
@@ -113,6 +117,9 @@ def prepare(opts: LaunchOptions) -> tuple[Scenario, Path]:
         # The run folder's scenario.toml then says how this run was wired.
         raw = {**raw, "network": {"mode": "client", "listen": [], "connect": [router_endpoint(opts)],
                                   "multicast": False}}
+    comms = raw.get("comms") or {}
+    if not opts.inproc and "tick_stagger_ms" not in comms:  # the lockstep ticks parents first by its own order
+        raw = {**raw, "comms": {**comms, "tick_stagger_ms": LAUNCH_TICK_STAGGER_WALL_MS * opts.speed}}
     sc = build_scenario(raw, opts.scenario)
     _check_sim_sections(raw, opts.scenario, sc)
     result = analyse(sc)

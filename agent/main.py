@@ -136,7 +136,7 @@ def main(argv: list[str] | None = None) -> int:
                            state_intake=sc.comms.state_intake)
             agents.append(Agent(sc, vehicle.id, bus, clock, link, on_exit=args.on_exit))
         # [comms] tick_stagger_ms: the process ticks at the phase of its first vehicle in parents-first order, and its
-        # vehicles in that order, as the lockstep fleet ticks them.
+        # vehicles in that order (a child of a sibling then uses the sibling's state of the same round).
         phases = {a.vid: tick_phase_s(sc, a.vid) for a in agents}
         order = {vid: i for i, vid in enumerate(parents_first(sc))}
         if phases[agents[0].vid] is not None:

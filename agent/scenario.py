@@ -86,7 +86,7 @@ class Comms:
     tick_stagger_ms: float = 0.0
 
 
-def parents_first(sc) -> list[int]:
+def parents_first(sc: Scenario) -> list[int]:
     """Vehicle ids in an order that puts parents before their children wherever the digraph allows (Kahn's algorithm,
     ties by scenario order; in a cycle, the vehicle with the fewest parents still to come goes next)."""
     ids = [v.id for v in sc.vehicles]

@@ -180,7 +180,9 @@ def report(path: Path, figure: Path | None) -> str:
         if r["bench"] == "scale":
             res = r["result"]
             topo = (res.get("topology", "mesh") + (", onboard agents" if res.get("onboard_agents") else "")
-                    + (f", {res['sim_kernel']} sims" if res.get("sim_kernel", "python") != "python" else ""))
+                    + (f", {res['sim_kernel']} sims" if res.get("sim_kernel", "python") != "python" else "")
+                    # the agents ticking parents first (launcher.launch: formation launch's default from 756667a)
+                    + (f", stagger {res['tick_stagger_ms']:g} ms" if res.get("tick_stagger_ms") else ""))
             key = (res["vehicles"], res["rate_hz"], topo, res.get("sims_per_process", 1),
                    res.get("agents_per_process", 1))
             scale.setdefault(key, []).append(res)

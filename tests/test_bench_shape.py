@@ -203,12 +203,15 @@ def test_matrix_report_keys_onboard_agents_and_compiled_sims_apart(tmp_path, cap
     aot = json.loads(json.dumps(plain))
     aot["result"]["sim_kernel"] = "aot"
     aot["result"]["cpu_percent"]["total"] = 123.4
+    staggered = json.loads(json.dumps(plain))  # the agents ticking parents first (formation launch's default)
+    staggered["result"]["tick_stagger_ms"] = 1.0
     f = tmp_path / "rows.jsonl"
-    f.write_text("".join(json.dumps(r) + "\n" for r in (plain, onboard, aot)))
+    f.write_text("".join(json.dumps(r) + "\n" for r in (plain, onboard, aot, staggered)))
     fig = tmp_path / "fig.png"
     assert matrix.main(["report", str(f), "--figure", str(fig)]) == 0
     table = [line for line in capsys.readouterr().out.splitlines() if line.startswith("| 16 | 100 |")]
-    assert [line.split(" | ")[2] for line in table] == ["mesh", "mesh, aot sims", "mesh, onboard agents"]
+    assert [line.split(" | ")[2] for line in table] == ["mesh", "mesh, aot sims", "mesh, onboard agents",
+                                                        "mesh, stagger 1 ms"]
     assert "/ 123.4 |" in table[1] and fig.stat().st_size > 10_000
 
 

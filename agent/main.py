@@ -137,12 +137,11 @@ def main(argv: list[str] | None = None) -> int:
             agents.append(Agent(sc, vehicle.id, bus, clock, link, on_exit=args.on_exit))
         # [comms] tick_stagger_ms: the process ticks at the phase of its first vehicle in parents-first order, and its
         # vehicles in that order (a child of a sibling then uses the sibling's state of the same round).
-        phases = {a.vid: tick_phase_s(sc, a.vid) for a in agents}
-        order = {vid: i for i, vid in enumerate(parents_first(sc))}
-        if phases[agents[0].vid] is not None:
-            agents.sort(key=lambda a: order[a.vid])
+        if sc.comms.tick_stagger_ms > 0:
+            rank = {vid: i for i, vid in enumerate(parents_first(sc))}
+            agents.sort(key=lambda a: rank[a.vid])
         try:
-            run_agents(agents, stopped, phase_s=phases[agents[0].vid])
+            run_agents(agents, stopped, phase_s=tick_phase_s(sc, agents[0].vid))
         finally:
             # From here the process must end, whatever a library does in its close. (An agent once stayed
             # in a futex wait after SIGTERM; that was its signal handler, deadlocked before this point, and

@@ -236,11 +236,12 @@ def run(n: int, rate_hz: float, duration_s: float, port_offset: int = 5000, log=
             start_t = fleet.now() + 1.0
             seq.command("start", start_t=start_t)
             log("formation started")
+            # ~0.2 s of this process's CPU, in the lead before the window (and again just after it)
+            speed = SpeedWindow()
             _sleep_until(fleet, start_t + WINDOW_LEAD_S)
             agents = {c.name: c.pid for c in fleet.children_by_role["agent"]}
             sims = {c.name: c.pid for c in fleet.children_by_role["sim"]}
             others = [c.pid for c in fleet.children_by_role["router"]]  # its routing is the fleet's cost too
-            speed = SpeedWindow()  # ~0.1 s of this process's CPU, just before the window and just after it
             st0, _ = fleet.snapshot()
             c0 = {pid: cpu_s(pid) for pid in [*agents.values(), *sims.values(), *others]}
             w0 = time.monotonic()

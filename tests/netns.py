@@ -581,6 +581,26 @@ class ProcFleet:
                 pass
             time.sleep(0.2)
 
+    def wait_logged_states(self, vids, after_t: float, timeout_run_s: float) -> None:
+        """Until the recorder's log holds a state of every vehicle in `vids` sent after run time after_t: the recorder's
+        own Zenoh links are back after a partition (they recover on their own schedule, not the agents'). Raises with
+        the vehicles still missing."""
+        from launcher.logfile import read_log
+
+        missing = set(vids)
+        end = time.monotonic() + timeout_run_s / self.speed
+        while time.monotonic() < end:
+            try:
+                log = read_log(self.log)
+                missing = set(vids) - {m.data.get("id") for m in log.messages
+                                       if m.topic.endswith("/state") and m.data.get("t", 0) > after_t}
+            except Exception:  # a log being written: read it again
+                pass
+            if not missing:
+                return
+            time.sleep(0.2)
+        raise AssertionError(f"the recorder logged no state of vehicles {sorted(missing)} after t = {after_t:.2f}")
+
     def wait(self, what: str, pred, timeout_run_s: float, poll_s: float = 0.05):
         """Poll pred(statuses, states) until true; timeout in run seconds; returns the snapshot."""
         end = time.monotonic() + timeout_run_s / self.speed

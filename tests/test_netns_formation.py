@@ -130,6 +130,9 @@ def test_formation_over_lossy_delayed_links_and_a_3s_partition(lab, tmp_path):
         recovery_s = t_below - t_heal
         print(f"partition of 3 for {PARTITION_S} s wall: rejoined {back_s:.2f} s (run) after heal, formation error "
               f"< 0.10 m again {recovery_s:.2f} s (run) after heal")
+        # The error as logged: once the recorder's links are back too (it failed once in CI with no state of some
+        # vehicle logged in the 5 s after the recovery, while the agents' statuses showed the formation back)
+        fleet.wait_logged_states((1, 2, 3, 4, 5), t_heal, 30.0)
         fleet.advance(5.0)
         t2 = fleet.now()
         err2 = fleet.logged_error(t2 - 5.0, t2)

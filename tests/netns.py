@@ -566,40 +566,37 @@ class ProcFleet:
         grid = np.arange(t_from, t_to, step_s)
         return formation_error_series(run.scenario, run.plan, run.tracks, run.start_t, grid).error_m
 
-    def wait_log_flush(self, t_run: float) -> None:
-        """Until the log holds states up to run time t_run (the recorder flushes every 0.5 s wall)."""
+    def _poll_states(self, done, timeout_wall_s: float) -> bool:
+        """Read the recorder's log every 0.2 s until done(state messages) is true (True) or the time is up (False)."""
         from launcher.logfile import read_log
 
-        end = time.monotonic() + 10.0
+        end = time.monotonic() + timeout_wall_s
         while time.monotonic() < end:
             try:
-                log = read_log(self.log)
-                ts = [m.data.get("t", 0) for m in log.messages[-200:] if m.topic.endswith("/state")]
-                if ts and max(ts) >= t_run:
-                    return
-            except Exception:
+                if done([m.data for m in read_log(self.log).messages if m.topic.endswith("/state")]):
+                    return True
+            except Exception:  # a log being written: read it again
                 pass
             time.sleep(0.2)
+        return False
+
+    def wait_log_flush(self, t_run: float) -> None:
+        """Until the log holds states up to run time t_run (the recorder flushes every 0.5 s wall; 10 s at most)."""
+        self._poll_states(lambda states: any(m.get("t", 0) >= t_run for m in states[-200:]), 10.0)
 
     def wait_logged_states(self, vids, after_t: float, timeout_run_s: float) -> None:
         """Until the recorder's log holds a state of every vehicle in `vids` sent after run time after_t: the recorder's
         own Zenoh links are back after a partition (they recover on their own schedule, not the agents'). Raises with
         the vehicles still missing."""
-        from launcher.logfile import read_log
-
         missing = set(vids)
-        end = time.monotonic() + timeout_run_s / self.speed
-        while time.monotonic() < end:
-            try:
-                log = read_log(self.log)
-                missing = set(vids) - {m.data.get("id") for m in log.messages
-                                       if m.topic.endswith("/state") and m.data.get("t", 0) > after_t}
-            except Exception:  # a log being written: read it again
-                pass
-            if not missing:
-                return
-            time.sleep(0.2)
-        raise AssertionError(f"the recorder logged no state of vehicles {sorted(missing)} after t = {after_t:.2f}")
+
+        def done(states) -> bool:
+            missing.clear()
+            missing.update(set(vids) - {m.get("id") for m in states if m.get("t", 0) > after_t})
+            return not missing
+
+        if not self._poll_states(done, timeout_run_s / self.speed):
+            raise AssertionError(f"the recorder logged no state of vehicles {sorted(missing)} after t = {after_t:.2f}")
 
     def wait(self, what: str, pred, timeout_run_s: float, poll_s: float = 0.05):
         """Poll pred(statuses, states) until true; timeout in run seconds; returns the snapshot."""

@@ -23,6 +23,12 @@ across passes (it is our code, and changes with it); this loop and this hash do 
 `bench.scale` and `bench.agent` report the probe, taken before and after the measured window, as `host_speed`, so
 that a run can be read against the speed of the host it ran on, and the three tell a slow core from a contended
 memory from slow compiled code.
+
+`host_speed` also says which interpreter ran (`interpreter()`), because the build matters as much as the hour: on
+2026-12-23 the development VM's two CPython 3.11 builds, pyenv's 3.11.7 (the default `python3`, libpython3.11.so
+shared) and Debian's 3.11.2 (/usr/bin/python3.11, libpython linked into the executable), ran python_loop_ns at
+~720 against ~360 ns in the same minutes, and a 16-vehicle fleet at 100 Hz took ~185 against ~155 % of the machine
+(docs/PERFORMANCE.md, "The interpreter").
 """
 
 from __future__ import annotations
@@ -30,10 +36,13 @@ from __future__ import annotations
 import argparse
 import hashlib
 import json
+import platform
 import random
 import statistics
 import sys
+import sysconfig
 import time
+from pathlib import Path
 
 BURSTS = 5
 LOOP_ITERATIONS = 20_000  # ~10 ms a burst on the development VM on 2026-12-23
@@ -103,24 +112,42 @@ def host_speed() -> dict:
             "sha256_ns_per_kib": round(sha_ns, 1)}
 
 
+def libpython_linking(maps: Path = Path("/proc/self/maps")) -> str:
+    """"shared" when this process runs the interpreter from a libpython shared object, "static" when it is linked
+    into the executable; read off the process's own mappings (without them, the build's Py_ENABLE_SHARED, which
+    only says that the build made a shared library, not that the executable uses it)."""
+    try:
+        mapped = maps.read_text()
+    except OSError:
+        return "shared" if sysconfig.get_config_var("Py_ENABLE_SHARED") else "static"
+    return "shared" if "/libpython" in mapped else "static"
+
+
+def interpreter() -> dict:
+    """{"executable", "version", "libpython"}: which Python ran the benchmark (see the module docstring)."""
+    return {"executable": sys.executable, "version": platform.python_version(), "libpython": libpython_linking()}
+
+
 class SpeedWindow:
-    """`w = SpeedWindow()` at a window's start (takes the probe), `w.result()` at its end: {"before", "after"}."""
+    """`w = SpeedWindow()` at a window's start (takes the probe), `w.result()` at its end: {"before", "after",
+    "interpreter"}."""
 
     def __init__(self):
         self.before = host_speed()
 
     def result(self) -> dict:
-        return {"before": self.before, "after": host_speed()}
+        return {"before": self.before, "after": host_speed(), "interpreter": interpreter()}
 
 
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(prog="python -m bench.host_speed")
     ap.add_argument("--json", action="store_true")
     args = ap.parse_args(argv)
-    r = host_speed()
-    print(json.dumps(r) if args.json else
+    r, py = host_speed(), interpreter()
+    print(json.dumps({**r, "interpreter": py}) if args.json else
           f"interpreted Python: {r['python_loop_ns']} ns a loop iteration, {r['python_memory_ns']} ns a random read "
-          f"of 32 MB; compiled (SHA-256): {r['sha256_ns_per_kib']} ns a KiB")
+          f"of 32 MB; compiled (SHA-256): {r['sha256_ns_per_kib']} ns a KiB; Python {py['version']} "
+          f"({py['executable']}, libpython {py['libpython']})")
     return 0
 
 

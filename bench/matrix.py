@@ -20,6 +20,7 @@ import statistics
 import subprocess
 import sys
 import time
+from collections import Counter
 from pathlib import Path
 
 from launcher.argtypes import at_least, names
@@ -255,6 +256,13 @@ def report(path: Path, figure: Path | None) -> str:
                          f"{statistics.median(x[k] for x in speeds):.1f}, {min(x[k] for x in speeds):.1f}-"
                          f"{max(x[k] for x in speeds):.1f}"
                          for k in ("python_loop_ns", "python_memory_ns", "sha256_ns_per_kib")]
+    # Which interpreter ran them (from the twenty-second pass): its build moves every figure (bench/host_speed.py).
+    builds = Counter(f"Python {py['version']} ({py['executable']}, libpython {py['libpython']})"
+                     for r in ok if isinstance(py := r["result"].get("host_speed", {}).get("interpreter"), dict))
+    if builds:
+        lines.append(f"interpreter{'s' if len(builds) > 1 else ''} of the runs: "
+                     + "; ".join(f"{b}: {n} run{'s' if n > 1 else ''}" for b, n in builds.most_common())
+                     + (" (the medians above mix them)" if len(builds) > 1 else ""))
     errors = [r for r in rows if "error" in r]
     loads = [r["load1"] for r in rows]
     lines += ["", f"runs: {len(rows)} ({len(errors)} failed); 1-min load before a run: median "

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 import os
+import platform
 import subprocess
 import sys
 
@@ -25,19 +26,43 @@ def _assert_speed(probe: dict) -> None:
     assert all(isinstance(v, float) and 0.0 < v < 1e9 for v in probe.values()), probe
 
 
+def _assert_interpreter(py: dict) -> None:
+    """The interpreter that ran a benchmark: this test's own (the benchmarks run under sys.executable)."""
+    assert py == {"executable": sys.executable, "version": platform.python_version(),
+                  "libpython": py["libpython"]}, py
+    assert py["libpython"] in ("shared", "static")
+
+
 def _assert_speed_window(r: dict) -> None:
-    """A benchmark's `host_speed`: the probe taken before its measured window and after it."""
-    assert set(r["host_speed"]) == {"before", "after"}
+    """A benchmark's `host_speed`: the probe taken before its measured window and after it, and the interpreter."""
+    assert set(r["host_speed"]) == {"before", "after", "interpreter"}
     _assert_speed(r["host_speed"]["before"])
     _assert_speed(r["host_speed"]["after"])
+    _assert_interpreter(r["host_speed"]["interpreter"])
 
 
 def test_host_speed_shape():
-    _assert_speed(_run("bench.host_speed"))
+    r = _run("bench.host_speed")
+    _assert_interpreter(r.pop("interpreter"))
+    _assert_speed(r)
     out = subprocess.run([sys.executable, "-m", "bench.host_speed"], cwd=ROOT, capture_output=True, text=True,
                          timeout=60)
     assert out.returncode == 0 and out.stdout.startswith("interpreted Python: ") and " ns a KiB" in out.stdout
     assert " ns a random read of 32 MB" in out.stdout
+    assert f"; Python {platform.python_version()} ({sys.executable}, libpython " in out.stdout
+
+
+def test_libpython_linking_is_read_off_the_process_mappings(tmp_path):
+    from bench.host_speed import libpython_linking
+
+    maps = tmp_path / "maps"
+    maps.write_text("7f00-7f01 r-xp 00000000 08:01 42 /root/.pyenv/versions/3.11.7/lib/libpython3.11.so.1.0\n"
+                    "7f02-7f03 r-xp 00000000 08:01 43 /usr/lib/x86_64-linux-gnu/libc.so.6\n")
+    assert libpython_linking(maps) == "shared"
+    maps.write_text("5500-5501 r-xp 00000000 08:01 44 /usr/bin/python3.11\n"
+                    "7f02-7f03 r-xp 00000000 08:01 43 /usr/lib/x86_64-linux-gnu/libc.so.6\n")
+    assert libpython_linking(maps) == "static"
+    assert libpython_linking(tmp_path / "none") in ("shared", "static")  # unreadable: the build's own say
 
 
 @pytest.mark.parametrize("workers", [1, 2])
@@ -225,11 +250,23 @@ def test_matrix_report_gives_the_host_speed_of_the_runs_that_have_it(tmp_path, c
         r = json.loads(json.dumps(old))
         probe = {"python_loop_ns": loop_ns, "python_memory_ns": loop_ns / 2, "sha256_ns_per_kib": 2 * loop_ns}
         r["result"]["host_speed"] = {"before": probe, "after": probe}
+        if loop_ns != 400.0:  # the twenty-second pass's rows also say which interpreter ran
+            r["result"]["host_speed"]["interpreter"] = {"executable": "/usr/bin/python3.11", "version": "3.11.2",
+                                                        "libpython": "static"}
         runs.append(r)
     f = tmp_path / "rows.jsonl"
     f.write_text("".join(json.dumps(r) + "\n" for r in runs))
     assert matrix.main(["report", str(f)]) == 0
-    out = [line for line in capsys.readouterr().out.splitlines() if line.startswith("host speed")]
+    out = [line for line in capsys.readouterr().out.splitlines() if line.startswith(("host speed", "interpreter"))]
     assert out == ["host speed before the runs' windows (3 runs), python_loop_ns: median 250.0, 100.0-400.0",
                    "host speed before the runs' windows (3 runs), python_memory_ns: median 125.0, 50.0-200.0",
-                   "host speed before the runs' windows (3 runs), sha256_ns_per_kib: median 500.0, 200.0-800.0"]
+                   "host speed before the runs' windows (3 runs), sha256_ns_per_kib: median 500.0, 200.0-800.0",
+                   "interpreter of the runs: Python 3.11.2 (/usr/bin/python3.11, libpython static): 2 runs"]
+    # Rows of two interpreters: the report says that its medians mix them.
+    runs[1]["result"]["host_speed"]["interpreter"] = {"executable": "/opt/py/bin/python", "version": "3.11.7",
+                                                      "libpython": "shared"}
+    f.write_text("".join(json.dumps(r) + "\n" for r in runs))
+    assert matrix.main(["report", str(f)]) == 0
+    out = [line for line in capsys.readouterr().out.splitlines() if line.startswith("interpreter")]
+    assert out == ["interpreters of the runs: Python 3.11.2 (/usr/bin/python3.11, libpython static): 2 runs; "
+                   "Python 3.11.7 (/opt/py/bin/python, libpython shared): 1 run (the medians above mix them)"]

@@ -26,9 +26,9 @@ memory from slow compiled code.
 
 `host_speed` also says which interpreter ran (`interpreter()`), because the build matters as much as the hour: on
 2026-12-23 the development VM's two CPython 3.11 builds, pyenv's 3.11.7 (the default `python3`, libpython3.11.so
-shared) and Debian's 3.11.2 (/usr/bin/python3.11, libpython linked into the executable), ran python_loop_ns at
-~720 against ~360 ns in the same minutes, and a 16-vehicle fleet at 100 Hz took ~185 against ~155 % of the machine
-(docs/PERFORMANCE.md, "The interpreter").
+shared) and Debian's 3.11.2 (/usr/bin/python3.11, libpython linked into the executable), alternated over 6 passes,
+ran python_loop_ns at a median of 523 against 372 ns, and a 16-vehicle fleet at 100 Hz took 184 against 153 % of the
+machine (docs/PERFORMANCE.md, "The interpreter").
 """
 
 from __future__ import annotations

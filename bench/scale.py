@@ -65,6 +65,20 @@ def cpu_s(pid: int) -> float:
     return (int(fields[11]) + int(fields[12])) / CLK_TCK
 
 
+def cpu_and_time_s(pid: int) -> tuple[float, float]:
+    """(cpu_s(pid), the monotonic time just after it was read)."""
+    return cpu_s(pid), time.monotonic()
+
+
+def cpu_percent(before: tuple[float, float], after: tuple[float, float]) -> float:
+    """% of one core between two cpu_and_time_s readings of one process, over that process's own interval, not the
+    window's: on a saturated machine this process may take long over reading ~100 processes' /proc files, and a
+    process read early in the first pass and late in the second then had more time than the window's span to run.
+    That is the likeliest reading of a 32-vehicle run of 2026-12-23 that summed to 231 % of the 2 cores, with every
+    process's share 1.2-1.3x the same configuration's in other runs."""
+    return 100.0 * (after[0] - before[0]) / (after[1] - before[1])
+
+
 def has_environment(pid: int, name: str) -> bool:
     """Whether process pid was started with the variable `name` in its environment."""
     return any(e.startswith(name.encode() + b"=") for e in Path(f"/proc/{pid}/environ").read_bytes().split(b"\0"))
@@ -243,13 +257,11 @@ def run(n: int, rate_hz: float, duration_s: float, port_offset: int = 5000, log=
             sims = {c.name: c.pid for c in fleet.children_by_role["sim"]}
             others = [c.pid for c in fleet.children_by_role["router"]]  # its routing is the fleet's cost too
             st0, _ = fleet.snapshot()
-            c0 = {pid: cpu_s(pid) for pid in [*agents.values(), *sims.values(), *others]}
-            w0 = time.monotonic()
+            c0 = {pid: cpu_and_time_s(pid) for pid in [*agents.values(), *sims.values(), *others]}
             stolen = StealWindow()
             wall0 = time.time()
             _sleep_until(fleet, start_t + WINDOW_LEAD_S + duration_s)
-            c1 = {pid: cpu_s(pid) for pid in c0}
-            w1 = time.monotonic()
+            c1 = {pid: cpu_and_time_s(pid) for pid in c0}
             steal_percent = stolen.percent()
             wall1 = time.time()
             st1, _ = fleet.snapshot()
@@ -274,8 +286,7 @@ def run(n: int, rate_hz: float, duration_s: float, port_offset: int = 5000, log=
                     sup.stop([locals()[z]])
             fleet.stop()
             sup.stop()
-        span = w1 - w0
-        cpu = {pid: 100.0 * (c1[pid] - c0[pid]) / span for pid in c0}
+        cpu = {pid: cpu_percent(c0[pid], c1[pid]) for pid in c0}
         rates, ticks, misses = [], 0, 0
         age, e2e = {}, {}
         for vid in sc.ids:

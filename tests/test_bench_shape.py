@@ -270,3 +270,12 @@ def test_matrix_report_gives_the_host_speed_of_the_runs_that_have_it(tmp_path, c
     out = [line for line in capsys.readouterr().out.splitlines() if line.startswith("interpreter")]
     assert out == ["interpreters of the runs: Python 3.11.2 (/usr/bin/python3.11, libpython static): 2 runs; "
                    "Python 3.11.7 (/opt/py/bin/python, libpython shared): 1 run (the medians above mix them)"]
+
+
+def test_scale_cpu_percent_is_over_each_process_own_interval():
+    from bench.scale import cpu_and_time_s, cpu_percent
+
+    # 0.5 s of CPU over the 10 s between that process's two readings: 5 %, whatever the window's own span was.
+    assert cpu_percent((10.0, 100.0), (10.5, 110.0)) == pytest.approx(5.0)
+    cpu_s, t_s = cpu_and_time_s(os.getpid())
+    assert cpu_s > 0.0 and t_s == pytest.approx(__import__("time").monotonic(), abs=5.0)

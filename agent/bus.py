@@ -34,9 +34,13 @@ its own put runs. The other callbacks never block. All append (receive time, byt
 
 from __future__ import annotations
 
+import glob
+import itertools
 import json
 import math
+import os
 import re
+import socket
 import threading
 from collections import deque
 from collections.abc import Callable, Iterable
@@ -45,7 +49,7 @@ from typing import Protocol
 import msgpack
 
 from agent.clock import Clock
-from agent.scenario import STATE_INTAKES
+from agent.scenario import LOCAL_SOCKET_DIR, SESSION_PLACEHOLDER, STATE_INTAKES, unix_socket_path
 
 INBOX = 8  # samples kept per parent between two ticks: only the newest valid one is used
 STATE_RING = 4  # samples Zenoh holds per parent until they are taken (pump or tick); the oldest falls off
@@ -187,6 +191,76 @@ def zenoh_error_text(exc: BaseException) -> str:
 ONE_AGENT_ZENOH_RUNTIME = "(app: (handover: net), acc: (handover: net), tx: (handover: net), rx: (handover: net))"
 
 
+_configs_built = itertools.count()
+
+
+def listen_endpoints(listen) -> list[str]:
+    """The endpoints a session listens on: SESSION_PLACEHOLDER made unique to this session, and the directory of a
+    Unix socket created (owner only) if missing. Zenoh removes its socket at close and takes over a stale one."""
+    session = f"{os.getpid()}-{next(_configs_built)}"
+    out = []
+    for ep in listen:
+        ep = ep.replace(SESSION_PLACEHOLDER, session)
+        path = unix_socket_path(ep)
+        if path:
+            os.makedirs(os.path.dirname(path) or ".", mode=0o700, exist_ok=True)
+        out.append(ep)
+    return out
+
+
+def remove_session_sockets(pid: int, folder: str = LOCAL_SOCKET_DIR) -> int:
+    """Remove the Unix sockets (and Zenoh's lock files beside them) that listen_endpoints named for process `pid`,
+    which has exited: a process killed with SIGKILL leaves them behind. Zenoh would take a stale one over, but they
+    would pile up. The caller knows the process is gone. Returns how many files went."""
+    gone = 0
+    for pattern in (f"{pid}-*.sock", f"{pid}-*.sock.lock"):
+        for path in glob.glob(os.path.join(glob.escape(folder), pattern)):
+            try:
+                os.unlink(path)
+                gone += 1
+            except FileNotFoundError:
+                pass
+    return gone
+
+
+def _running(pid: int) -> bool:
+    """A process of this pid exists and is not a zombie (a killed child not yet reaped has closed its sockets)."""
+    try:
+        with open(f"/proc/{pid}/stat", "rb") as f:
+            return f.read().rpartition(b")")[2].split()[0] not in (b"Z", b"X")
+    except (OSError, IndexError):
+        return False
+
+
+def sweep_stale_sockets(folder: str = LOCAL_SOCKET_DIR) -> int:
+    """Remove the sockets in folder whose process (the pid in the name) is gone and that nobody listens on any more:
+    what a run killed with SIGKILL (its launcher, and with it the agents) left behind. A socket that still accepts
+    (a process in another pid namespace) stays. Returns how many files went."""
+    gone = 0
+    for path in glob.glob(os.path.join(glob.escape(folder), "*-*.sock")):
+        pid = os.path.basename(path).split("-", 1)[0]
+        if not pid.isdigit() or _running(int(pid)):
+            continue
+        probe = socket.socket(socket.AF_UNIX, socket.SOCK_STREAM)
+        try:
+            probe.settimeout(0.2)
+            probe.connect(path)
+            continue  # it accepts: alive, somewhere
+        except ConnectionRefusedError:
+            pass
+        except OSError:
+            continue
+        finally:
+            probe.close()
+        for stale in (path, path + ".lock"):
+            try:
+                os.unlink(stale)
+                gone += 1
+            except FileNotFoundError:
+                pass
+    return gone
+
+
 def zenoh_config(network=None, config_file: str | None = None):
     """A zenoh.Config: the `--zenoh` JSON5 file as is, else the scenario's [network] section (or its safe
     defaults: peer, listen tcp/127.0.0.1:0, multicast scouting on "lo"). Never the library's stock config,
@@ -201,7 +275,7 @@ def zenoh_config(network=None, config_file: str | None = None):
         network = Network()
     c = zenoh.Config()
     c.insert_json5("mode", json.dumps(network.mode))
-    c.insert_json5("listen/endpoints", json.dumps(list(network.listen)))
+    c.insert_json5("listen/endpoints", json.dumps(listen_endpoints(network.listen)))
     c.insert_json5("connect/endpoints", json.dumps(list(network.connect)))
     c.insert_json5("scouting/multicast/enabled", "true" if network.multicast else "false")
     # Zenoh's shared-memory transport off. Its default puts every put, query or reply above 3 KB through a 16 MiB

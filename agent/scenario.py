@@ -174,6 +174,25 @@ class Edge:
     k: float  # weight k_ji, 1/s^2
 
 
+# `[network] listen` may name a Unix domain socket with this placeholder in its path: each session then listens on a
+# socket of its own (the process id and a count of the configs the process built: agent.bus.listen_endpoints), as
+# "tcp/127.0.0.1:0" gives each its own port. `formation launch` puts a run's sessions there by default (LOCAL_LISTEN):
+# every process of the run is on this machine, and a Unix socket costs the kernel less than TCP on loopback.
+SESSION_PLACEHOLDER = "{session}"
+UNIX_PREFIX = "unixsock-stream/"
+LOCAL_SOCKET_DIR = "/tmp/zenoh-formation"
+LOCAL_LISTEN = f"{UNIX_PREFIX}{LOCAL_SOCKET_DIR}/{SESSION_PLACEHOLDER}.sock"
+UNIX_PATH_MAX = 107  # bytes of a socket's path (sockaddr_un.sun_path, 108 with its NUL)
+_SESSION_EXPANDED_MAX = len("4194304-999999")  # the widest pid (pid_max) and a generous count
+
+
+def unix_socket_path(endpoint: str) -> str | None:
+    """The file of a `unixsock-stream/PATH[?metadata][#config]` endpoint, None for any other link."""
+    if not endpoint.startswith(UNIX_PREFIX):
+        return None
+    return endpoint.removeprefix(UNIX_PREFIX).split("?", 1)[0].split("#", 1)[0]
+
+
 @dataclass(frozen=True)
 class Network:
     """Zenoh session settings. Defaults are safe on one machine (loopback only)."""
@@ -634,6 +653,16 @@ def _network(r: _Reader | None) -> Network:
                   connect_retry_ms=_int_ms(r, "connect_retry_ms", d.connect_retry_ms, 10, 600_000))
     if out.mode == "client" and not out.connect:
         raise r.fail("connect", "client mode needs at least one router endpoint")
+    if any(SESSION_PLACEHOLDER in ep for ep in out.connect):
+        raise r.fail("connect", f"{SESSION_PLACEHOLDER} names this session's own socket: it is for listen endpoints")
+    for ep in out.listen:
+        path = unix_socket_path(ep)
+        if path is not None:
+            widest = path.replace(SESSION_PLACEHOLDER, "0" * _SESSION_EXPANDED_MAX)
+            n = len(widest.encode())
+            if not path or n > UNIX_PATH_MAX:
+                raise r.fail("listen", f"{ep!r}: a Unix socket's path must be 1..{UNIX_PATH_MAX} bytes"
+                             + (f" with {SESSION_PLACEHOLDER} expanded" if SESSION_PLACEHOLDER in path else ""))
     r.done()
     return out
 

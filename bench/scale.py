@@ -21,6 +21,8 @@ Figures (all over the window):
 - topology (`--topology`): "mesh", every session a Zenoh peer of every other (the launcher's default), or
   "router", every session (agents, operator, the baseline pair) a client of one `formation router` process,
   whose CPU is in the total and in router_cpu_percent. "auto" (default): the mesh up to 16 vehicles.
+- zenoh_link (`--zenoh-link`): the launcher's, "unix" (each session on a Unix domain socket; the default) or
+  "tcp" (loopback ports). The baseline pair takes the run's [network], so it goes over the same links.
 - in_formation: vehicles whose last status at the window's end shows them flying the formation (phase FORMATION,
   not degraded, no failsafe). Below N, the other figures are not a working fleet's: a saturated machine keeps the
   agents' rate and the age of the samples that do arrive while others are dropped, and agents hold for lost parents.
@@ -49,7 +51,7 @@ from bench.host_steal import CLK_TCK, StealWindow
 from bench.scenario_gen import write
 from bench.sim_kernel import ensure_aot_kernel
 from launcher.argtypes import at_least, positive
-from launcher.launch import MAX_ID, LaunchError, LaunchOptions, MultiProcessFleet, prepare, router_endpoint
+from launcher.launch import MAX_ID, ZENOH_LINKS, LaunchError, LaunchOptions, MultiProcessFleet, prepare
 from launcher.metrics import edge_errors_now
 from launcher.sequence import RunAborted, Sequencer
 from launcher.supervise import Supervisor
@@ -192,7 +194,8 @@ def topology_for(n: int, topology: str = "auto") -> str:
 def run(n: int, rate_hz: float, duration_s: float, port_offset: int = 5000, log=None,
         error_s: float = ERROR_S, topology: str = "auto", keep_logs: str | None = None,
         sim_kernel: str = "python", sims_per_process: int = 1, pin_cpus: bool = False,
-        agents_per_process: int = 1, onboard_agents: bool = False, tick_stagger_ms: float | None = None) -> dict:
+        agents_per_process: int = 1, onboard_agents: bool = False, tick_stagger_ms: float | None = None,
+        zenoh_link: str | None = None) -> dict:
     log = log or (lambda msg: None)
     topology = topology_for(n, topology)
     if sim_kernel == "numba":
@@ -220,7 +223,7 @@ def run(n: int, rate_hz: float, duration_s: float, port_offset: int = 5000, log=
         # The launcher's --router: the run's scenario then makes every session a client of that router.
         opts = LaunchOptions(scenario=str(src), out=str(d / "run"), port_offset=port_offset, quiet=True,
                              router=topology == "router", sims_per_process=sims_per_process,
-                             agents_per_process=agents_per_process, pin_cpus=pin_cpus)
+                             agents_per_process=agents_per_process, pin_cpus=pin_cpus, zenoh_link=zenoh_link)
         sc, out = prepare(opts)
         plan = FormationPlan(sc)
         sup = Supervisor(out / "logs")
@@ -235,7 +238,7 @@ def run(n: int, rate_hz: float, duration_s: float, port_offset: int = 5000, log=
         try:
             t_launch = time.monotonic()
             fleet.start_processes()
-            zargs = ["--connect", router_endpoint(opts)] if opts.router else []
+            zargs = ["--scenario", str(out / "scenario.toml")]  # the run's links: Unix sockets or TCP, mesh or router
             py = sys.executable
             zsub = sup.spawn("zenoh-sub", [py, "-m", "bench.zenoh_pair", "sub", "--key", zkey, "--out", str(zfile)]
                              + zargs)
@@ -329,7 +332,7 @@ def run(n: int, rate_hz: float, duration_s: float, port_offset: int = 5000, log=
             "zenoh_baseline_us": {"one_way_p50": round(_pct(zlat, 0.5), 1) if zlat else None,
                                   "one_way_p99": round(_pct(zlat, 0.99), 1) if zlat else None},
             "formation_error_final_m": None if err is None else round(err, 4),
-            "topology": topology,
+            "topology": topology, "zenoh_link": opts.zenoh_link or ZENOH_LINKS[0],
             "sim_kernel": sim_kernel,
             "sims_per_process": sims_per_process, "agents_per_process": agents_per_process, "pin_cpus": pin_cpus,
             # what the agents ran with: their scenario's intake, and how many had the unit's Zenoh runtime
@@ -439,6 +442,8 @@ def main(argv=None) -> int:
     ap.add_argument("--tick-stagger-ms", type=at_least(0.0, float), default=None, metavar="MS",
                     help="the scenario's [comms] tick_stagger_ms (default: the launcher's, parents first 1 ms apart; "
                     "0: each agent ticks from its own start)")
+    ap.add_argument("--zenoh-link", choices=ZENOH_LINKS, default=None,
+                    help="the sessions' links, as `formation launch --zenoh-link` (default: the launcher's, unix)")
     ap.add_argument("--json", action="store_true")
     a = ap.parse_args(argv)
     try:
@@ -447,7 +452,7 @@ def main(argv=None) -> int:
                   error_s=a.error_s, topology=a.topology, keep_logs=a.keep_logs, sim_kernel=a.sim_kernel,
                   sims_per_process=a.sims_per_process, pin_cpus=a.pin_cpus,
                   agents_per_process=a.agents_per_process, onboard_agents=a.onboard_agents,
-                  tick_stagger_ms=a.tick_stagger_ms)
+                  tick_stagger_ms=a.tick_stagger_ms, zenoh_link=a.zenoh_link)
     except LaunchError as e:  # refused before anything started
         print(f"bench.scale: {e}", file=sys.stderr)
         return 2

@@ -7,7 +7,8 @@ The publisher sends a state-sized msgpack map (~110 bytes, its `time.time()` ins
 QoS (DROP, express, REAL_TIME) at HZ on absolute deadlines; the subscriber (a default-callback subscriber,
 as the agents have) stamps each sample with `time.time()` on arrival and, when stopped, writes
 [[recv_t, one_way_s], ...] as JSON. Both use the agents' default network config (peer, loopback, multicast
-scouting on lo), or with `--connect ENDPOINT` are clients of that router, as the agents then are.
+scouting on lo), or with `--connect ENDPOINT` are clients of that router, or with `--scenario FILE` take that
+scenario's [network] (a run's, with its Unix sockets or router), as the agents then do.
 bench/scale.py runs the pair alongside the fleet, so both see the same load.
 """
 
@@ -25,22 +26,25 @@ from agent.signals import stop_on_signals
 from launcher.argtypes import positive
 
 
-def _session(connect: str | None = None):
-    """The agents' default config (peer mesh), or a client of the router at `connect` (bench.scale --topology
-    router: the same path the agents' samples take)."""
+def _session(connect: str | None = None, scenario: str | None = None):
+    """The agents' default config (peer mesh), a client of the router at `connect`, or the [network] of a run's
+    scenario (bench.scale: the same links and path the agents' samples take)."""
     import zenoh
 
     from agent.bus import zenoh_config
-    from agent.scenario import Network
+    from agent.scenario import Network, load_scenario
 
-    net = Network(mode="client", listen=(), connect=(connect,), multicast=False) if connect else None
+    if scenario:
+        net = load_scenario(scenario).network
+    else:
+        net = Network(mode="client", listen=(), connect=(connect,), multicast=False) if connect else None
     return zenoh, zenoh.open(zenoh_config(net))
 
 
-def sub(key: str, out: str, connect: str | None = None) -> int:
+def sub(key: str, out: str, connect: str | None = None, scenario: str | None = None) -> int:
     stopped = stop_on_signals(signal.SIGINT, signal.SIGTERM)
     rows: list[tuple[float, float]] = []
-    zenoh, s = _session(connect)
+    zenoh, s = _session(connect, scenario)
     with s:
         def cb(sample) -> None:
             now = time.time()
@@ -57,9 +61,9 @@ def sub(key: str, out: str, connect: str | None = None) -> int:
     return 0
 
 
-def pub(key: str, rate_hz: float, connect: str | None = None) -> int:
+def pub(key: str, rate_hz: float, connect: str | None = None, scenario: str | None = None) -> int:
     stopped = stop_on_signals(signal.SIGINT, signal.SIGTERM)
-    zenoh, s = _session(connect)
+    zenoh, s = _session(connect, scenario)
     with s:
         p = s.declare_publisher(key, congestion_control=zenoh.CongestionControl.DROP, express=True,
                                 priority=zenoh.Priority.REAL_TIME)
@@ -88,8 +92,11 @@ def main(argv=None) -> int:
     ap.add_argument("--rate", type=positive(), default=100.0)
     ap.add_argument("--out")
     ap.add_argument("--connect", metavar="ENDPOINT", help="be a client of this router (default: peer mesh)")
+    ap.add_argument("--scenario", metavar="FILE", help="take the session's [network] from this scenario (a run's)")
     a = ap.parse_args(argv)
-    return sub(a.key, a.out, a.connect) if a.role == "sub" else pub(a.key, a.rate, a.connect)
+    if a.role == "sub":
+        return sub(a.key, a.out, a.connect, a.scenario)
+    return pub(a.key, a.rate, a.connect, a.scenario)
 
 
 if __name__ == "__main__":

@@ -43,7 +43,7 @@ def cmd_launch(args) -> int:
               force=args.force, overwrite=args.overwrite, port_offset=args.port_offset, quiet=args.quiet,
               secure=args.secure, router=args.router, workers=args.workers,
               sims_per_process=args.sims_per_process, agents_per_process=args.agents_per_process,
-              pin_cpus=args.pin_cpus)
+              pin_cpus=args.pin_cpus, zenoh_link=args.zenoh_link)
     return run_launch(LaunchOptions(**kw))
 
 
@@ -142,6 +142,8 @@ def build_parser() -> argparse.ArgumentParser:
                     "onboard; more share wake-ups and save CPU in a simulation on one machine, docs/PERFORMANCE.md)")
     la.add_argument("--pin-cpus", action="store_true", help="confine vehicle i's agent and simulator to CPU "
                     "(i - 1) mod the CPUs this launcher may use, so each pair shares one CPU's caches")
+    la.add_argument("--zenoh-link", metavar="unix|tcp", help="how the run's processes meet over Zenoh on this "
+                    "machine: Unix domain sockets (the default; cheaper for the kernel) or TCP on loopback")
     la.set_defaults(func=cmd_launch)
     cm = sub.add_parser("cmd", help="broadcast an operator command to a fleet and report who acknowledged")
     cm.add_argument("command", choices=("takeoff", "start", "land", "hold", "goto"))

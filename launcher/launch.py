@@ -17,7 +17,16 @@ from pathlib import Path
 
 import tomli_w
 
-from agent.scenario import MAX_VEHICLE_ID, Scenario, ScenarioError, build_scenario, load_raw
+from agent.scenario import (
+    LOCAL_LISTEN,
+    LOCAL_SOCKET_DIR,
+    MAX_VEHICLE_ID,
+    UNIX_PREFIX,
+    Scenario,
+    ScenarioError,
+    build_scenario,
+    load_raw,
+)
 from launcher.check import analyse, explain
 from launcher.sequence import RunAborted, Sequencer, Timeline
 from launcher.supervise import Supervisor, tail
@@ -70,7 +79,17 @@ class LaunchOptions:
     sims_per_process: int = 1  # simulated vehicles per formation-sim process (sim/main.py: shared wake-ups)
     agents_per_process: int = 1  # vehicles' agents per formation-agent process (agent/main.py: shared wake-ups)
     pin_cpus: bool = False  # each vehicle's agent and sim on one CPU (vehicle_cpus)
+    # The processes' Zenoh links on this machine (ZENOH_LINKS): "unix" or "tcp"; None is the default, "unix".
+    zenoh_link: str | None = None
     extra_agent_args: tuple[str, ...] = field(default_factory=tuple)
+
+
+# `--zenoh-link`: how the sessions of a multi-process run on this machine meet. "unix": every session listens on a
+# Unix domain socket of its own in agent.scenario.LOCAL_SOCKET_DIR (the router of `--router` on one named after its
+# port); "tcp": on loopback ports, as before. A scenario's own `[network] listen` is kept either way. Why unix: the
+# kernel's part of a message is cheaper than TCP's loopback path (one agent alone, 24 alternated rounds under two
+# interpreter builds: 0.2-0.5 points of a core less, docs/PERFORMANCE.md "One agent").
+ZENOH_LINKS = ("unix", "tcp")
 
 
 class LaunchError(RuntimeError):
@@ -102,6 +121,13 @@ def _check_options(opts: LaunchOptions) -> None:
         raise LaunchError("--router with --secure: a secure run already goes through its fleet router")
     if opts.router and opts.inproc:
         raise LaunchError("--router is for the multi-process run; --inproc has no network")
+    if opts.zenoh_link is not None:
+        if opts.zenoh_link not in ZENOH_LINKS:
+            raise LaunchError(f"--zenoh-link must be one of {', '.join(ZENOH_LINKS)}, got {opts.zenoh_link!r}")
+        if opts.inproc:
+            raise LaunchError("--zenoh-link chooses the links between processes; --inproc has no network")
+        if opts.secure:
+            raise LaunchError("--zenoh-link with --secure: a secure run's links are the TLS endpoints of its keys")
     lo, hi = PORT_OFFSET_RANGE
     if not lo <= opts.port_offset <= hi:
         raise LaunchError(f"--port-offset must be {lo}..{hi} (every port it moves within 1024..65535), got "
@@ -117,6 +143,11 @@ def prepare(opts: LaunchOptions) -> tuple[Scenario, Path]:
         # The run folder's scenario.toml then says how this run was wired.
         raw = {**raw, "network": {"mode": "client", "listen": [], "connect": [router_endpoint(opts)],
                                   "multicast": False}}
+    elif _unix_links(opts):
+        network = raw.get("network")
+        network = network if isinstance(network, dict) else {}
+        if "listen" not in network and network.get("mode", "peer") == "peer":  # a listen of the scenario's own stays
+            raw = {**raw, "network": {**network, "listen": [LOCAL_LISTEN]}}
     comms = raw.get("comms") or {}
     if not opts.inproc and "tick_stagger_ms" not in comms:  # the lockstep ticks parents first by its own order
         raw = {**raw, "comms": {**comms, "tick_stagger_ms": LAUNCH_TICK_STAGGER_WALL_MS * opts.speed}}
@@ -137,9 +168,17 @@ def prepare(opts: LaunchOptions) -> tuple[Scenario, Path]:
     return sc, out
 
 
+def _unix_links(opts: LaunchOptions) -> bool:
+    return not opts.inproc and not opts.secure and (opts.zenoh_link or ZENOH_LINKS[0]) == "unix"
+
+
 def router_endpoint(opts: LaunchOptions) -> str:
-    """Where `--router` runs the fleet's router: Zenoh's usual port, moved with --port-offset."""
-    return f"tcp/127.0.0.1:{ROUTER_PORT + opts.port_offset}"
+    """Where `--router` runs the fleet's router: Zenoh's usual port, moved with --port-offset; with Unix links, a
+    socket named after that port (two runs side by side keep theirs apart the same way)."""
+    port = ROUTER_PORT + opts.port_offset
+    if _unix_links(opts):
+        return f"{UNIX_PREFIX}{LOCAL_SOCKET_DIR}/router-{port}.sock"
+    return f"tcp/127.0.0.1:{port}"
 
 
 def _check_sim_sections(raw: dict, source: str, sc: Scenario) -> None:
@@ -296,6 +335,10 @@ class MultiProcessFleet:
         env = {"FORMATION_EPOCH": repr(self.epoch), "FORMATION_SPEED": repr(self.opts.speed),
                "PYTHONUNBUFFERED": "1"}
         clock_args = ["--epoch", repr(self.epoch), "--speed", repr(self.opts.speed)]
+        if _unix_links(self.opts):  # what a run killed with SIGKILL left there (Zenoh would take it over anyway)
+            from agent.bus import sweep_stale_sockets
+
+            sweep_stale_sockets()
         if self.secure is not None:
             self._start_router(py, env)
             self.operator = Operator(self.sc.fleet, self.clock, zenoh_file=str(self.secure["operator"]))
@@ -369,6 +412,12 @@ class MultiProcessFleet:
         if self.operator is not None:
             self.operator.close()
         self.sup.stop(self.children_by_role["router"])
+        if _unix_links(self.opts):  # the sockets of a child that was killed (a clean exit removes its own)
+            from agent.bus import remove_session_sockets
+
+            for child in self.sup.children:
+                if not child.alive():
+                    remove_session_sockets(child.pid)
 
 
 # ------------------------------------------------------------------------------------------ the command

@@ -21,7 +21,7 @@ import signal
 import sys
 import time
 
-from agent.bus import zenoh_error_text
+from agent.bus import listen_endpoints, zenoh_error_text
 from agent.scenario import KEEP_ALIVE_RANGE, LEASE_MS_RANGE
 from agent.signals import stop_on_signals
 
@@ -35,7 +35,7 @@ def router_config(listen=DEFAULT_LISTEN, connect=(), lease_ms: int | None = None
 
     c = zenoh.Config()
     c.insert_json5("mode", '"router"')
-    c.insert_json5("listen/endpoints", json.dumps(list(listen)))
+    c.insert_json5("listen/endpoints", json.dumps(listen_endpoints(listen)))  # a Unix socket's folder made
     c.insert_json5("connect/endpoints", json.dumps(list(connect)))
     c.insert_json5("transport/shared_memory/enabled", "false")  # off, as in agent.bus.zenoh_config (which says why)
     if multicast_interface:

@@ -5,6 +5,7 @@ the lastcmd queryable used by late joiners."""
 from __future__ import annotations
 
 import json
+import os
 import socket
 import sys
 import threading
@@ -150,6 +151,68 @@ def test_zenoh_config_defaults_are_loopback(tmp_path):
     f.write_text('{ mode: "client", connect: { endpoints: ["tcp/127.0.0.1:7999"] } }')
     c2 = zenoh_config(Network(), str(f))
     assert json.loads(c2.get_json("mode")) == "client"
+
+
+def test_sessions_on_unix_sockets_listen_each_on_its_own_and_find_each_other(fleet_name, tmp_path):
+    """`[network] listen` with {session} in a Unix socket's path (what `formation launch` gives a run's processes):
+    each config gets its own socket in a folder made for it (owner only), two peers find each other by multicast
+    scouting on lo and exchange states over those sockets alone, and Zenoh removes the sockets at close."""
+    from agent.bus import zenoh_config
+    from agent.scenario import Network
+
+    folder = tmp_path / "z"
+    net = Network(listen=(f"unixsock-stream/{folder}/{{session}}.sock",))
+    ca, cb = zenoh_config(net), zenoh_config(net)
+    (ea,), (eb,) = json.loads(ca.get_json("listen/endpoints")), json.loads(cb.get_json("listen/endpoints"))
+    assert ea != eb and "{session}" not in ea + eb and ea.startswith(f"unixsock-stream/{folder}/")
+    assert folder.is_dir() and folder.stat().st_mode & 0o077 == 0
+    got: list[bytes] = []
+    with zenoh.open(ca) as a, zenoh.open(cb) as b:
+        assert sorted(p.name for p in folder.glob("*.sock")) == sorted(Path(e).name for e in (ea, eb))
+        sub = b.declare_subscriber(state_key(fleet_name, 1), lambda smp: got.append(smp.payload.to_bytes()))
+        pub = a.declare_publisher(state_key(fleet_name, 1))
+        assert wait(lambda: pub.matching_status.matching, 10.0)
+        pub.put(b"over a unix socket")
+        assert wait(lambda: got, 5.0)
+        sub.undeclare()
+    assert got == [b"over a unix socket"]
+    assert list(folder.iterdir()) == []
+
+
+def test_sockets_left_by_killed_processes_are_removed_and_live_ones_kept(tmp_path):
+    """A session killed with SIGKILL leaves its socket and Zenoh's lock file. remove_session_sockets (the launcher,
+    for a child it saw die) takes a given pid's; sweep_stale_sockets (the launcher, before a run) takes those of
+    gone processes that refuse connections, and keeps one that still accepts or whose process exists."""
+    import subprocess
+
+    from agent.bus import remove_session_sockets, sweep_stale_sockets
+
+    def dead_pid() -> int:
+        p = subprocess.Popen(["true"])
+        p.wait()
+        return p.pid
+
+    def stale(name: str) -> None:  # bound, never listened on, closed: what a killed session leaves
+        s = socket.socket(socket.AF_UNIX)
+        s.bind(str(tmp_path / name))
+        s.close()
+        (tmp_path / f"{name}.lock").touch()
+
+    gone, killed, mine = dead_pid(), dead_pid(), os.getpid()
+    stale(f"{gone}-0.sock")
+    stale(f"{mine}-7.sock")
+    stale(f"{killed}-0.sock")
+    stale(f"{killed}-1.sock")
+    live = socket.socket(socket.AF_UNIX)
+    live.bind(str(tmp_path / f"{dead_pid()}-0.sock"))  # as a process in another pid namespace would have it
+    live.listen()
+    try:
+        assert remove_session_sockets(killed, str(tmp_path)) == 4
+        assert sweep_stale_sockets(str(tmp_path)) == 2
+        left = sorted(p.name for p in tmp_path.iterdir())
+        assert left == sorted([f"{mine}-7.sock", f"{mine}-7.sock.lock", Path(live.getsockname()).name]), left
+    finally:
+        live.close()
 
 
 def test_sessions_leave_no_shared_memory_behind(fleet_name):

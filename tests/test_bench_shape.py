@@ -180,7 +180,8 @@ def test_scale_shape(n, topology, sims_per_process, agents_per_process, pin, onb
                       "formation_error_final_m", "topology", "router_cpu_percent", "router_threads", "sim_kernel",
                       "sims_per_process", "agents_per_process", "agents_reporting", "exited", "pin_cpus",
                       "in_formation", "onboard_agents", "agent_state_intake", "agents_with_zenoh_runtime",
-                      "sim_vehicles_on_kernel", "host_steal_percent", "host_speed", "tick_stagger_ms"}
+                      "sim_vehicles_on_kernel", "host_steal_percent", "host_speed", "tick_stagger_ms", "zenoh_link"}
+    assert r["zenoh_link"] == "unix"  # the launcher's default: every session of the run on a Unix socket
     assert r["tick_stagger_ms"] == 1.0  # the launcher's: parents first, 1 ms apart (launcher.launch.prepare)
     assert 0.0 <= r["host_steal_percent"] <= 100.0 * os.cpu_count()
     _assert_speed_window(r)

@@ -239,6 +239,8 @@ def test_recorder_kill_in_a_launch_aborts_lands_and_keeps_the_log(tmp_path):
         # the launcher notices, lands whoever listens, reports the dead recorder and exits 1; nothing is left
         assert p.returncode == 1 and "recorder exited" in stderr, stderr
         assert wait_for(lambda: not pids_with(marker), 10.0), pids_with(marker)
+        # its Zenoh session's Unix socket died with it, unclosed: the launcher removed it
+        assert list(Path("/tmp/zenoh-formation").glob(f"{rec[0]}-*")) == []
         last_t, truncated, n = _last_state_t(out)
         log = read_log(out / "log.mcap")
         kill_run_t = run_clock_of(log).now() - (time.time() - signal_t) * SPEED
@@ -259,10 +261,17 @@ def test_launcher_kill_mid_formation_no_orphans_and_log_reads_back(tmp_path):
     p = _launch(out, "--port-offset", "320")
     try:
         _wait_formation_in_log(out, 90.0)
+        run_pids = [p.pid, *pids_with(marker)]
         p.send_signal(signal.SIGKILL)
         t_kill = time.time()
         p.wait(timeout=10)
         assert wait_for(lambda: not pids_with(marker), 10.0), f"orphans: {describe(pids_with(marker))}"
+        # the agents died by SIGKILL with it, their Unix sockets unclosed: the next launch's sweep removes them
+        from agent.bus import sweep_stale_sockets
+
+        left = [f for pid in run_pids for f in Path("/tmp/zenoh-formation").glob(f"{pid}-*")]
+        assert left and sweep_stale_sockets() >= len(left)
+        assert [f for pid in run_pids for f in Path("/tmp/zenoh-formation").glob(f"{pid}-*")] == []
         last_t, truncated, n = _last_state_t(out)
         log = read_log(out / "log.mcap")
         lost_wall_s = (run_clock_of(log).now() - (time.time() - t_kill) * SPEED - last_t) / SPEED

@@ -96,22 +96,49 @@ def test_secure_launch_without_keys_is_refused_before_anything_starts(tmp_path):
 
 
 @pytest.mark.slow
-def test_router_launch_flies_with_every_session_a_client_of_one_router(tmp_path):
+@pytest.mark.parametrize(("link", "endpoint"), [((), "unixsock-stream//tmp/zenoh-formation/router-7717.sock"),
+                                                (("--zenoh-link", "tcp"), "tcp/127.0.0.1:7717")])
+def test_router_launch_flies_with_every_session_a_client_of_one_router(tmp_path, link, endpoint):
     out = tmp_path / "rt"
     marker = str(out / "scenario.toml")
     try:
-        r = launch(out, "--speed", "3", "--port-offset", "270", "--router")
+        r = launch(out, "--speed", "3", "--port-offset", "270", "--router", *link)
         assert r.returncode == 0, r.stderr
         rep = json.loads((out / "report.json").read_text())
         assert rep["formation_error_m"]["final"] < 0.10 and rep["comms"]["rejected"] == 0
         import tomllib
 
         net = tomllib.loads((out / "scenario.toml").read_text())["network"]  # the run folder says how it was wired
-        assert net == {"mode": "client", "listen": [], "connect": ["tcp/127.0.0.1:7717"], "multicast": False}
-        assert "router ready tcp/127.0.0.1:7717" in (out / "logs" / "router.log").read_text()
+        assert net == {"mode": "client", "listen": [], "connect": [endpoint], "multicast": False}
+        assert f"router ready {endpoint}" in (out / "logs" / "router.log").read_text()
         assert pids_with(marker) == []
+        assert not Path("/tmp/zenoh-formation/router-7717.sock").exists()  # the router's socket went with it
     finally:
         kill_all(marker)
+
+
+def _wiring(tmp_path, name: str, text: str = "", **kw) -> dict:
+    """The [network] that prepare() writes into the run folder's scenario (nothing is started)."""
+    import tomllib
+
+    from launcher.launch import LaunchOptions, prepare
+
+    src = tmp_path / f"{name}.toml"
+    src.write_text(SHORT.read_text() + text)
+    _, out = prepare(LaunchOptions(scenario=str(src), out=str(tmp_path / name), **kw))
+    return tomllib.loads((out / "scenario.toml").read_text()).get("network", {})
+
+
+def test_a_run_on_this_machine_listens_on_unix_sockets_unless_told_otherwise(tmp_path):
+    from agent.scenario import LOCAL_LISTEN
+
+    assert _wiring(tmp_path, "default") == {"listen": [LOCAL_LISTEN]}
+    assert _wiring(tmp_path, "tcp", zenoh_link="tcp") == {}  # the scenario's own defaults: TCP on loopback
+    own = '\n[network]\nlisten = ["tcp/127.0.0.1:0"]\nmulticast_interface = "lo"\n'
+    assert _wiring(tmp_path, "own", own) == {"listen": ["tcp/127.0.0.1:0"], "multicast_interface": "lo"}
+    client = '\n[network]\nmode = "client"\nlisten = []\nconnect = ["tcp/10.0.0.1:7447"]\n'
+    assert _wiring(tmp_path, "client", client)["connect"] == ["tcp/10.0.0.1:7447"]
+    assert _wiring(tmp_path, "inproc", inproc=True) == {}
 
 
 @pytest.mark.parametrize("extra", [["--inproc"], ["--secure", "keys"]])
@@ -167,7 +194,10 @@ def test_every_agent_in_one_process_flies_the_same_formation(tmp_path):
                                                (["--sims-per-process", "2", "--inproc"], "--inproc has none"),
                                                (["--agents-per-process", "0"], "must be >= 1"),
                                                (["--agents-per-process", "3", "--inproc"], "--inproc has none"),
-                                               (["--pin-cpus", "--inproc"], "--pin-cpus places the processes")])
+                                               (["--pin-cpus", "--inproc"], "--pin-cpus places the processes"),
+                                               (["--zenoh-link", "tcp", "--inproc"], "--inproc has no network"),
+                                               (["--zenoh-link", "unix", "--secure", "keys"], "TLS endpoints"),
+                                               (["--zenoh-link", "udp"], "must be one of unix, tcp, got 'udp'")])
 def test_process_placement_options_are_refused_in_one_line_when_they_cannot_apply(tmp_path, extra, needle):
     out = tmp_path / "no"
     r = launch(out, *extra)

@@ -77,6 +77,10 @@ def test_overrides():
     (lambda t: t.replace("duration = 10.0", 'duration = "long"'), "duration: expected a number"),
     (lambda t: t.replace("slot = [1.0, 0.0, 1.0]", "slot = [1.0, 0.0]"), "vehicles[1].slot: expected a list of 3"),
     (lambda t: t.replace("[control]", "[control\n"), "not valid TOML"),
+    (lambda t: t + '[network]\nlisten = ["unixsock-stream//tmp/' + "d" * 90 + '/{session}.sock"]\n',
+     "a Unix socket's path must be 1..107 bytes with {session} expanded"),
+    (lambda t: t + '[network]\nconnect = ["unixsock-stream//tmp/{session}.sock"]\n',
+     "network.connect: {session} names this session's own socket"),
 ])
 def test_validation_errors_as_the_user_sees_them(tmp_path, edit, message):
     f = tmp_path / "bad.toml"

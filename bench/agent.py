@@ -38,7 +38,10 @@ real sim, alone on the machine; its whole process's CPU, by thread, RSS and loop
 `flight_tick`: the same flight right after it, with `[comms] state_intake = "tick"` (the control loop takes the
 parents' states from Zenoh at its tick: no pump thread per parent, agent/bus.py). `flight_onboard`: then as the
 onboard service runs it, "tick" and the environment of deploy/formation-agent@.service (ZENOH_RUNTIME: Zenoh's
-runtimes on one thread).
+runtimes on one thread). `flight_onboard_unix`: that, with the scenario's `[network] listen` on a Unix socket per
+session (agent.scenario.LOCAL_LISTEN, as `formation launch` runs): the agent and this process, its only Zenoh peer,
+meet over a Unix socket instead of loopback TCP. Onboard that is the shape of an agent whose peer is a router on the
+companion computer (docs/DEPLOY.md); the router's own CPU is not in the figure (here this process stands in for it).
 """
 
 from __future__ import annotations
@@ -60,7 +63,7 @@ from pymavlink.dialects.v20 import common as mavlink
 from agent import wire
 from agent.controller import VehicleController
 from agent.formation import FormationPlan
-from agent.scenario import load_scenario
+from agent.scenario import LOCAL_LISTEN, load_scenario
 from bench.agent_flight import flight, onboard_environment
 from bench.host_costs import host_costs, median_us
 from bench.host_speed import SpeedWindow
@@ -352,10 +355,13 @@ def _measure(a) -> dict:
         res["host_us"] = host_costs(LOOP_SCALE, REPS)
         runs = [startup(path, fleet) for _ in range(a.startup_runs)]
         if a.flight_seconds > 0:
-            for key, intake, env in (("flight", "arrival", None), ("flight_tick", "tick", None),
-                                     ("flight_onboard", "tick", onboard_environment())):
+            unix = {"listen": [LOCAL_LISTEN]}
+            for key, intake, env, network in (("flight", "arrival", None, None), ("flight_tick", "tick", None, None),
+                                              ("flight_onboard", "tick", onboard_environment(), None),
+                                              ("flight_onboard_unix", "tick", onboard_environment(), unix)):
                 flight_path = Path(d) / f"{key}8.toml"
-                write(flight_path, 8, rate_hz=50.0, duration_s=600.0, fleet=fleet, comms={"state_intake": intake})
+                write(flight_path, 8, rate_hz=50.0, duration_s=600.0, fleet=fleet, comms={"state_intake": intake},
+                      network=network)
                 res[key] = flight(flight_path, 1.0 if a.quick else a.flight_seconds, agent_env=env)
         if a.sections:
             res["tick_sections"] = tick_sections(tick_path, Path(d), 1.0 if a.quick else max(a.flight_seconds, 5.0))

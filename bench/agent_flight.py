@@ -65,6 +65,28 @@ def onboard_environment() -> dict[str, str]:
     return {} if runtime is None else {"ZENOH_RUNTIME": runtime}
 
 
+def stream_links(pid: int) -> dict[str, int]:
+    """The connected stream sockets that process `pid` holds, by kind: {"tcp": n, "unix": n} (its Zenoh links; the
+    MAVLink link is UDP). Read off /proc/<pid>/fd and the kernel's socket tables."""
+    inodes = set()
+    for fd in Path(f"/proc/{pid}/fd").iterdir():
+        try:
+            target = os.readlink(fd)
+        except OSError:
+            continue
+        if target.startswith("socket:["):
+            inodes.add(target[8:-1])
+    out = {"tcp": 0, "unix": 0}
+    for table in ("tcp", "tcp6"):
+        for line in Path(f"/proc/net/{table}").read_text().splitlines()[1:]:
+            f = line.split()
+            out["tcp"] += f[3] == "01" and f[9] in inodes  # ESTABLISHED
+    for line in Path("/proc/net/unix").read_text().splitlines()[1:]:
+        f = line.split()
+        out["unix"] += f[4] == "0001" and f[5] == "03" and f[6] in inodes  # a connected stream socket
+    return out
+
+
 class StateListener:
     """A subscriber on one vehicle's state, as the operator (launcher/operator.py) and the children have: the
     state then goes somewhere, as in any flight, and `count` says how much of it arrived."""
@@ -181,6 +203,7 @@ def flight(scenario_path: Path, seconds: float, agent_argv: list[str] | None = N
             steal_percent = stolen.percent()
             out1 = listener.count
             rss = rss_mb(agent.pid)
+            links = stream_links(agent.pid)
             st = _wait_for(statuses, lambda st: st.get("t", 0.0) > clock.now() - 1.0, 2.0, "report its status")
             sub.undeclare()
             listener.undeclare()
@@ -207,4 +230,5 @@ def flight(scenario_path: Path, seconds: float, agent_argv: list[str] | None = N
             "cpu_percent": round(100.0 * total / wall_ns, 2),
             "cpu_percent_by_thread": {k: round(100.0 * v / wall_ns, 2) for k, v in by_name.most_common()},
             "rss_mb": round(rss, 1), "sim_cpu_percent": round(100.0 * sim_ns / wall_ns, 2),
-            "state_out_hz": round((out1 - out0) / (t1 - t0), 1), "host_steal_percent": steal_percent}
+            "state_out_hz": round((out1 - out0) / (t1 - t0), 1), "host_steal_percent": steal_percent,
+            "zenoh_links": links}

@@ -237,7 +237,11 @@ def report(path: Path, figure: Path | None) -> str:
                 ("flight_tick.main_thread_percent", "flight_tick", ("cpu_percent_by_thread", "main"), 2),
                 ("flight_onboard.cpu_percent (the same, and the systemd unit's ZENOH_RUNTIME)", "flight_onboard",
                  ("cpu_percent",), 2),
-                ("flight_onboard.main_thread_percent", "flight_onboard", ("cpu_percent_by_thread", "main"), 2)):
+                ("flight_onboard.main_thread_percent", "flight_onboard", ("cpu_percent_by_thread", "main"), 2),
+                ("flight_onboard_unix.cpu_percent (the same, its Zenoh peer over a Unix socket)",
+                 "flight_onboard_unix", ("cpu_percent",), 2),
+                ("flight_onboard_unix.main_thread_percent", "flight_onboard_unix", ("cpu_percent_by_thread", "main"),
+                 2)):
             lines.append(f"| {label} | {_fmt(_med(agent, key, *path), nd)} |")
     # One agent's CPU at 50 Hz with 3 parents (the target): the scale runs' agents with 3 parents, by fleet size
     # (runs with one agent per process only: a process of several cannot be split).

@@ -17,8 +17,9 @@ def parents_of(i: int) -> list[int]:
 
 
 def scenario(n: int, rate_hz: float = 50.0, duration_s: float = 30.0, virtual: bool = False, fleet: str = "bench",
-             spacing_m: float = 1.5, comms: dict | None = None) -> dict:
-    """comms: the scenario's `[comms]` keys (e.g. {"state_intake": "tick"}); None leaves the defaults."""
+             spacing_m: float = 1.5, comms: dict | None = None, network: dict | None = None) -> dict:
+    """comms, network: the scenario's `[comms]` and `[network]` keys (e.g. {"state_intake": "tick"}); None leaves
+    the defaults."""
     cols = max(1, math.ceil(math.sqrt(n)))
     vehicles, edges = [], []
     for i in range(1, n + 1):
@@ -40,6 +41,8 @@ def scenario(n: int, rate_hz: float = 50.0, duration_s: float = 30.0, virtual: b
     }
     if comms:
         out["comms"] = dict(comms)
+    if network:
+        out["network"] = dict(network)
     return out
 
 

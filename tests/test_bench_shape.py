@@ -103,11 +103,15 @@ def test_agent_shape():
     _assert_speed_window(r)
     # one agent flew in formation on its three parents' states, and its threads' CPU adds up; three times: its
     # states taken by a pump thread per parent (the default), by the control loop at its tick, and that with the
-    # onboard unit's environment
-    for key in ("flight", "flight_tick", "flight_onboard"):
+    # onboard unit's environment, and that with its Zenoh peer over a Unix socket
+    for key in ("flight", "flight_tick", "flight_onboard", "flight_onboard_unix"):
         f = r[key]
         assert set(f) == {"seconds", "parents", "rate_hz", "cpu_percent", "cpu_percent_by_thread", "rss_mb",
-                          "sim_cpu_percent", "state_out_hz", "host_steal_percent"}, key
+                          "sim_cpu_percent", "state_out_hz", "host_steal_percent", "zenoh_links"}, key
+        # its Zenoh peer (this benchmark's session) over loopback TCP, or over Unix sockets alone
+        links = f["zenoh_links"]
+        assert (links["tcp"], links["unix"] >= 1) == (0, True) if key.endswith("_unix") else (
+            links["tcp"] >= 1 and links["unix"] == 0), (key, links)
         assert 0.0 <= f["host_steal_percent"] <= 100.0 * os.cpu_count()
         assert f["sim_cpu_percent"] > 0  # the sim ran 1 kHz physics meanwhile
         assert 40.0 < f["state_out_hz"] < 60.0, key  # its state went out to a listener, one a tick, as in a flight
@@ -119,8 +123,9 @@ def test_agent_shape():
     assert r["flight"]["cpu_percent_by_thread"]["python"] > 0.05
     assert r["flight_tick"]["cpu_percent_by_thread"].get("python", 0.0) < 0.05
     # and as the onboard unit runs it: Zenoh's runtimes on one thread (net-0), no rx workers
-    onboard = r["flight_onboard"]["cpu_percent_by_thread"]
-    assert onboard["net-0"] > 0 and not any(k.startswith("rx-") for k in onboard), onboard
+    for key in ("flight_onboard", "flight_onboard_unix"):
+        onboard = r[key]["cpu_percent_by_thread"]
+        assert onboard["net-0"] > 0 and not any(k.startswith("rx-") for k in onboard), (key, onboard)
     # the tick's sections, in the lockstep fleet (memory transports) and in the real process (UDP, Zenoh)
     for where, transport, other in (("lockstep", "memory", "UDP"), ("real_time", "UDP", "memory")):
         sec = r["tick_sections"][where]

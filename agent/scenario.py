@@ -176,8 +176,9 @@ class Edge:
 
 # `[network] listen` may name a Unix domain socket with this placeholder in its path: each session then listens on a
 # socket of its own (the process id and a count of the configs the process built: agent.bus.listen_endpoints), as
-# "tcp/127.0.0.1:0" gives each its own port. `formation launch` puts a run's sessions there by default (LOCAL_LISTEN):
-# every process of the run is on this machine, and a Unix socket costs the kernel less than TCP on loopback.
+# "tcp/127.0.0.1:0" gives each its own port. `formation launch --zenoh-link unix` puts a run's sessions there
+# (LOCAL_LISTEN): every process of the run is on this machine, and a Unix socket costs the kernel less than TCP's
+# loopback path.
 SESSION_PLACEHOLDER = "{session}"
 UNIX_PREFIX = "unixsock-stream/"
 LOCAL_SOCKET_DIR = "/tmp/zenoh-formation"

@@ -21,8 +21,8 @@ Figures (all over the window):
 - topology (`--topology`): "mesh", every session a Zenoh peer of every other (the launcher's default), or
   "router", every session (agents, operator, the baseline pair) a client of one `formation router` process,
   whose CPU is in the total and in router_cpu_percent. "auto" (default): the mesh up to 16 vehicles.
-- zenoh_link (`--zenoh-link`): the launcher's, "unix" (each session on a Unix domain socket; the default) or
-  "tcp" (loopback ports). The baseline pair takes the run's [network], so it goes over the same links.
+- zenoh_link (`--zenoh-link`): the launcher's, "tcp" (loopback ports; the default) or "unix" (each session on a
+  Unix domain socket). The baseline pair takes the run's [network], so it goes over the same links.
 - in_formation: vehicles whose last status at the window's end shows them flying the formation (phase FORMATION,
   not degraded, no failsafe). Below N, the other figures are not a working fleet's: a saturated machine keeps the
   agents' rate and the age of the samples that do arrive while others are dropped, and agents hold for lost parents.
@@ -443,7 +443,7 @@ def main(argv=None) -> int:
                     help="the scenario's [comms] tick_stagger_ms (default: the launcher's, parents first 1 ms apart; "
                     "0: each agent ticks from its own start)")
     ap.add_argument("--zenoh-link", choices=ZENOH_LINKS, default=None,
-                    help="the sessions' links, as `formation launch --zenoh-link` (default: the launcher's, unix)")
+                    help="the sessions' links, as `formation launch --zenoh-link` (default: the launcher's, tcp)")
     ap.add_argument("--json", action="store_true")
     a = ap.parse_args(argv)
     try:

@@ -142,8 +142,8 @@ def build_parser() -> argparse.ArgumentParser:
                     "onboard; more share wake-ups and save CPU in a simulation on one machine, docs/PERFORMANCE.md)")
     la.add_argument("--pin-cpus", action="store_true", help="confine vehicle i's agent and simulator to CPU "
                     "(i - 1) mod the CPUs this launcher may use, so each pair shares one CPU's caches")
-    la.add_argument("--zenoh-link", metavar="unix|tcp", help="how the run's processes meet over Zenoh on this "
-                    "machine: Unix domain sockets (the default; cheaper for the kernel) or TCP on loopback")
+    la.add_argument("--zenoh-link", metavar="tcp|unix", help="how the run's processes meet over Zenoh on this "
+                    "machine: TCP on loopback (the default) or Unix domain sockets, a socket per session")
     la.set_defaults(func=cmd_launch)
     cm = sub.add_parser("cmd", help="broadcast an operator command to a fleet and report who acknowledged")
     cm.add_argument("command", choices=("takeoff", "start", "land", "hold", "goto"))

@@ -79,17 +79,18 @@ class LaunchOptions:
     sims_per_process: int = 1  # simulated vehicles per formation-sim process (sim/main.py: shared wake-ups)
     agents_per_process: int = 1  # vehicles' agents per formation-agent process (agent/main.py: shared wake-ups)
     pin_cpus: bool = False  # each vehicle's agent and sim on one CPU (vehicle_cpus)
-    # The processes' Zenoh links on this machine (ZENOH_LINKS): "unix" or "tcp"; None is the default, "unix".
+    # The processes' Zenoh links on this machine (ZENOH_LINKS): "tcp" or "unix"; None is the default, "tcp".
     zenoh_link: str | None = None
     extra_agent_args: tuple[str, ...] = field(default_factory=tuple)
 
 
-# `--zenoh-link`: how the sessions of a multi-process run on this machine meet. "unix": every session listens on a
-# Unix domain socket of its own in agent.scenario.LOCAL_SOCKET_DIR (the router of `--router` on one named after its
-# port); "tcp": on loopback ports, as before. A scenario's own `[network] listen` is kept either way. Why unix: the
-# kernel's part of a message is cheaper than TCP's loopback path (one agent alone, 24 alternated rounds under two
-# interpreter builds: 0.2-0.5 points of a core less, docs/PERFORMANCE.md "One agent").
-ZENOH_LINKS = ("unix", "tcp")
+# `--zenoh-link`: how the sessions of a multi-process run on this machine meet. "tcp" (the default): on loopback ports.
+# "unix": every session listens on a Unix domain socket of its own in agent.scenario.LOCAL_SOCKET_DIR (the router of
+# `--router` on one named after its port). A scenario's own `[network] listen` is kept either way. What unix changes
+# (docs/PERFORMANCE.md, twenty-third pass): one agent alone takes 0.3-0.5 points of a core less (24 alternated rounds),
+# the router of 32 @ 50 Hz ~1.5 points less; but the peer mesh of 16 @ 100 Hz had a longer state-age tail in 7 of 9
+# alternated rounds and no CPU saved, so the targets' fleets stay on TCP until a quicker hour tells them apart.
+ZENOH_LINKS = ("tcp", "unix")
 
 
 class LaunchError(RuntimeError):

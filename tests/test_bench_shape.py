@@ -166,10 +166,12 @@ def test_host_floor_without_a_compiler_says_so_in_one_line():
     assert out.stderr.strip() == "bench.host_floor: no C compiler (cc or gcc) on PATH"
 
 
-@pytest.mark.parametrize("n,topology,sims_per_process,agents_per_process,pin,onboard,sim_kernel",
-                         [(2, "mesh", 1, 1, False, False, "python"), (2, "router", 2, 2, True, False, "python"),
-                          (2, "mesh", 1, 1, False, True, "python"), (2, "mesh", 2, 1, False, False, "aot")])
-def test_scale_shape(n, topology, sims_per_process, agents_per_process, pin, onboard, sim_kernel, tmp_path):
+@pytest.mark.parametrize("n,topology,sims_per_process,agents_per_process,pin,onboard,sim_kernel,link",
+                         [(2, "mesh", 1, 1, False, False, "python", "tcp"),
+                          (2, "router", 2, 2, True, False, "python", "unix"),
+                          (2, "mesh", 1, 1, False, True, "python", "tcp"),
+                          (2, "mesh", 2, 1, False, False, "aot", "unix")])
+def test_scale_shape(n, topology, sims_per_process, agents_per_process, pin, onboard, sim_kernel, link, tmp_path):
     # CPU comes in 10 ms ticks: an onboard agent (~2.5 % of a core) gets ~2.5 of them in a 1 s window, and then
     # none in about one run of twelve; in 3 s, ~7.5 (none about once in 2,000 runs)
     duration = "3" if onboard else "1"
@@ -177,7 +179,8 @@ def test_scale_shape(n, topology, sims_per_process, agents_per_process, pin, onb
     r = _run("bench.scale", "--vehicles", str(n), "--rate", "50", "--duration", duration, "--error-s", "0.5",
              "--topology", topology, "--sims-per-process", str(sims_per_process),
              "--agents-per-process", str(agents_per_process), *(["--pin-cpus"] if pin else []),
-             *(["--onboard-agents"] if onboard else []), "--sim-kernel", sim_kernel, timeout=150.0,
+             *(["--onboard-agents"] if onboard else []), "--sim-kernel", sim_kernel,
+             *(["--zenoh-link", link] if link != "tcp" else []), timeout=150.0,
              env={**os.environ, "FORMATION_KERNEL_DIR": str(tmp_path)})
     assert r["sim_kernel"] == sim_kernel and r["sim_vehicles_on_kernel"] == n  # what the sims said they ran
     assert set(r) == {"vehicles", "rate_hz", "duration_s", "achieved_rate_hz", "deadline_miss_fraction",
@@ -186,7 +189,7 @@ def test_scale_shape(n, topology, sims_per_process, agents_per_process, pin, onb
                       "sims_per_process", "agents_per_process", "agents_reporting", "exited", "pin_cpus",
                       "in_formation", "onboard_agents", "agent_state_intake", "agents_with_zenoh_runtime",
                       "sim_vehicles_on_kernel", "host_steal_percent", "host_speed", "tick_stagger_ms", "zenoh_link"}
-    assert r["zenoh_link"] == "unix"  # the launcher's default: every session of the run on a Unix socket
+    assert r["zenoh_link"] == link  # the launcher's default (TCP on loopback), or every session on a Unix socket
     assert r["tick_stagger_ms"] == 1.0  # the launcher's: parents first, 1 ms apart (launcher.launch.prepare)
     assert 0.0 <= r["host_steal_percent"] <= 100.0 * os.cpu_count()
     _assert_speed_window(r)

@@ -228,7 +228,7 @@ def _last_state_t(out: Path) -> tuple[float, bool, int]:
 def test_recorder_kill_in_a_launch_aborts_lands_and_keeps_the_log(tmp_path):
     out = tmp_path / "rec"
     marker = str(out / "scenario.toml")
-    p = _launch(out, "--port-offset", "310")
+    p = _launch(out, "--port-offset", "310", "--zenoh-link", "unix")
     try:
         _wait_formation_in_log(out, 90.0)
         rec = [pid for pid in pids_with(marker) if "launcher.recorder" in Path(f"/proc/{pid}/cmdline").read_text()]
@@ -258,7 +258,7 @@ def test_recorder_kill_in_a_launch_aborts_lands_and_keeps_the_log(tmp_path):
 def test_launcher_kill_mid_formation_no_orphans_and_log_reads_back(tmp_path):
     out = tmp_path / "lk"
     marker = str(out / "scenario.toml")
-    p = _launch(out, "--port-offset", "320")
+    p = _launch(out, "--port-offset", "320", "--zenoh-link", "unix")
     try:
         _wait_formation_in_log(out, 90.0)
         run_pids = [p.pid, *pids_with(marker)]

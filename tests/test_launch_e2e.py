@@ -96,8 +96,8 @@ def test_secure_launch_without_keys_is_refused_before_anything_starts(tmp_path):
 
 
 @pytest.mark.slow
-@pytest.mark.parametrize(("link", "endpoint"), [((), "unixsock-stream//tmp/zenoh-formation/router-7717.sock"),
-                                                (("--zenoh-link", "tcp"), "tcp/127.0.0.1:7717")])
+@pytest.mark.parametrize(("link", "endpoint"), [
+    ((), "tcp/127.0.0.1:7717"), (("--zenoh-link", "unix"), "unixsock-stream//tmp/zenoh-formation/router-7717.sock")])
 def test_router_launch_flies_with_every_session_a_client_of_one_router(tmp_path, link, endpoint):
     out = tmp_path / "rt"
     marker = str(out / "scenario.toml")
@@ -129,16 +129,17 @@ def _wiring(tmp_path, name: str, text: str = "", **kw) -> dict:
     return tomllib.loads((out / "scenario.toml").read_text()).get("network", {})
 
 
-def test_a_run_on_this_machine_listens_on_unix_sockets_unless_told_otherwise(tmp_path):
+def test_zenoh_link_unix_puts_each_session_of_a_run_on_its_own_unix_socket(tmp_path):
     from agent.scenario import LOCAL_LISTEN
 
-    assert _wiring(tmp_path, "default") == {"listen": [LOCAL_LISTEN]}
-    assert _wiring(tmp_path, "tcp", zenoh_link="tcp") == {}  # the scenario's own defaults: TCP on loopback
-    own = '\n[network]\nlisten = ["tcp/127.0.0.1:0"]\nmulticast_interface = "lo"\n'
-    assert _wiring(tmp_path, "own", own) == {"listen": ["tcp/127.0.0.1:0"], "multicast_interface": "lo"}
+    assert _wiring(tmp_path, "default") == {}  # the scenario's own defaults: TCP on loopback
+    assert _wiring(tmp_path, "tcp", zenoh_link="tcp") == {}
+    assert _wiring(tmp_path, "unix", zenoh_link="unix") == {"listen": [LOCAL_LISTEN]}
+    own = '\n[network]\nlisten = ["tcp/127.0.0.1:0"]\nmulticast_interface = "lo"\n'  # a listen of its own stays
+    assert _wiring(tmp_path, "own", own, zenoh_link="unix") == {"listen": ["tcp/127.0.0.1:0"],
+                                                                "multicast_interface": "lo"}
     client = '\n[network]\nmode = "client"\nlisten = []\nconnect = ["tcp/10.0.0.1:7447"]\n'
-    assert _wiring(tmp_path, "client", client)["connect"] == ["tcp/10.0.0.1:7447"]
-    assert _wiring(tmp_path, "inproc", inproc=True) == {}
+    assert _wiring(tmp_path, "client", client, zenoh_link="unix")["connect"] == ["tcp/10.0.0.1:7447"]
 
 
 @pytest.mark.parametrize("extra", [["--inproc"], ["--secure", "keys"]])
@@ -197,7 +198,7 @@ def test_every_agent_in_one_process_flies_the_same_formation(tmp_path):
                                                (["--pin-cpus", "--inproc"], "--pin-cpus places the processes"),
                                                (["--zenoh-link", "tcp", "--inproc"], "--inproc has no network"),
                                                (["--zenoh-link", "unix", "--secure", "keys"], "TLS endpoints"),
-                                               (["--zenoh-link", "udp"], "must be one of unix, tcp, got 'udp'")])
+                                               (["--zenoh-link", "udp"], "must be one of tcp, unix, got 'udp'")])
 def test_process_placement_options_are_refused_in_one_line_when_they_cannot_apply(tmp_path, extra, needle):
     out = tmp_path / "no"
     r = launch(out, *extra)

@@ -208,21 +208,6 @@ def listen_endpoints(listen) -> list[str]:
     return out
 
 
-def remove_session_sockets(pid: int, folder: str = LOCAL_SOCKET_DIR) -> int:
-    """Remove the Unix sockets (and Zenoh's lock files beside them) that listen_endpoints named for process `pid`,
-    which has exited: a process killed with SIGKILL leaves them behind. Zenoh would take a stale one over, but they
-    would pile up. The caller knows the process is gone. Returns how many files went."""
-    gone = 0
-    for pattern in (f"{pid}-*.sock", f"{pid}-*.sock.lock"):
-        for path in glob.glob(os.path.join(glob.escape(folder), pattern)):
-            try:
-                os.unlink(path)
-                gone += 1
-            except FileNotFoundError:
-                pass
-    return gone
-
-
 def _running(pid: int) -> bool:
     """A process of this pid exists and is not a zombie (a killed child not yet reaped has closed its sockets)."""
     try:
@@ -233,9 +218,10 @@ def _running(pid: int) -> bool:
 
 
 def sweep_stale_sockets(folder: str = LOCAL_SOCKET_DIR) -> int:
-    """Remove the sockets in folder whose process (the pid in the name) is gone and that nobody listens on any more:
-    what a run killed with SIGKILL (its launcher, and with it the agents) left behind. A socket that still accepts
-    (a process in another pid namespace) stays. Returns how many files went."""
+    """Remove the sockets (and Zenoh's lock files beside them) in folder whose process, the pid in the name that
+    listen_endpoints gave it, is gone and that nobody listens on any more: what a session killed with SIGKILL left
+    behind (Zenoh would take a stale one over, but they would pile up). A socket that still accepts (a process in
+    another pid namespace) stays. Returns how many files went."""
     gone = 0
     for path in glob.glob(os.path.join(glob.escape(folder), "*-*.sock")):
         pid = os.path.basename(path).split("-", 1)[0]

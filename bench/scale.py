@@ -51,7 +51,7 @@ from bench.host_steal import CLK_TCK, StealWindow
 from bench.scenario_gen import write
 from bench.sim_kernel import ensure_aot_kernel
 from launcher.argtypes import at_least, positive
-from launcher.launch import MAX_ID, ZENOH_LINKS, LaunchError, LaunchOptions, MultiProcessFleet, prepare
+from launcher.launch import MAX_ID, ZENOH_LINKS, LaunchError, LaunchOptions, MultiProcessFleet, prepare, zenoh_link_of
 from launcher.metrics import edge_errors_now
 from launcher.sequence import RunAborted, Sequencer
 from launcher.supervise import Supervisor
@@ -332,7 +332,7 @@ def run(n: int, rate_hz: float, duration_s: float, port_offset: int = 5000, log=
             "zenoh_baseline_us": {"one_way_p50": round(_pct(zlat, 0.5), 1) if zlat else None,
                                   "one_way_p99": round(_pct(zlat, 0.99), 1) if zlat else None},
             "formation_error_final_m": None if err is None else round(err, 4),
-            "topology": topology, "zenoh_link": opts.zenoh_link or ZENOH_LINKS[0],
+            "topology": topology, "zenoh_link": zenoh_link_of(opts),
             "sim_kernel": sim_kernel,
             "sims_per_process": sims_per_process, "agents_per_process": agents_per_process, "pin_cpus": pin_cpus,
             # what the agents ran with: their scenario's intake, and how many had the unit's Zenoh runtime

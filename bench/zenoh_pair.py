@@ -7,8 +7,8 @@ The publisher sends a state-sized msgpack map (~110 bytes, its `time.time()` ins
 QoS (DROP, express, REAL_TIME) at HZ on absolute deadlines; the subscriber (a default-callback subscriber,
 as the agents have) stamps each sample with `time.time()` on arrival and, when stopped, writes
 [[recv_t, one_way_s], ...] as JSON. Both use the agents' default network config (peer, loopback, multicast
-scouting on lo), or with `--connect ENDPOINT` are clients of that router, or with `--scenario FILE` take that
-scenario's [network] (a run's, with its Unix sockets or router), as the agents then do.
+scouting on lo), or with `--scenario FILE` that scenario's [network] (a run's: its router or its Unix sockets), as
+the agents then do.
 bench/scale.py runs the pair alongside the fleet, so both see the same load.
 """
 
@@ -26,25 +26,21 @@ from agent.signals import stop_on_signals
 from launcher.argtypes import positive
 
 
-def _session(connect: str | None = None, scenario: str | None = None):
-    """The agents' default config (peer mesh), a client of the router at `connect`, or the [network] of a run's
-    scenario (bench.scale: the same links and path the agents' samples take)."""
+def _session(scenario: str | None = None):
+    """The agents' default config (peer mesh), or the [network] of a run's scenario (bench.scale: the same links and
+    path the agents' samples take)."""
     import zenoh
 
     from agent.bus import zenoh_config
-    from agent.scenario import Network, load_scenario
+    from agent.scenario import load_scenario
 
-    if scenario:
-        net = load_scenario(scenario).network
-    else:
-        net = Network(mode="client", listen=(), connect=(connect,), multicast=False) if connect else None
-    return zenoh, zenoh.open(zenoh_config(net))
+    return zenoh, zenoh.open(zenoh_config(load_scenario(scenario).network if scenario else None))
 
 
-def sub(key: str, out: str, connect: str | None = None, scenario: str | None = None) -> int:
+def sub(key: str, out: str, scenario: str | None = None) -> int:
     stopped = stop_on_signals(signal.SIGINT, signal.SIGTERM)
     rows: list[tuple[float, float]] = []
-    zenoh, s = _session(connect, scenario)
+    zenoh, s = _session(scenario)
     with s:
         def cb(sample) -> None:
             now = time.time()
@@ -61,9 +57,9 @@ def sub(key: str, out: str, connect: str | None = None, scenario: str | None = N
     return 0
 
 
-def pub(key: str, rate_hz: float, connect: str | None = None, scenario: str | None = None) -> int:
+def pub(key: str, rate_hz: float, scenario: str | None = None) -> int:
     stopped = stop_on_signals(signal.SIGINT, signal.SIGTERM)
-    zenoh, s = _session(connect, scenario)
+    zenoh, s = _session(scenario)
     with s:
         p = s.declare_publisher(key, congestion_control=zenoh.CongestionControl.DROP, express=True,
                                 priority=zenoh.Priority.REAL_TIME)
@@ -91,12 +87,9 @@ def main(argv=None) -> int:
     ap.add_argument("--key", required=True)
     ap.add_argument("--rate", type=positive(), default=100.0)
     ap.add_argument("--out")
-    ap.add_argument("--connect", metavar="ENDPOINT", help="be a client of this router (default: peer mesh)")
     ap.add_argument("--scenario", metavar="FILE", help="take the session's [network] from this scenario (a run's)")
     a = ap.parse_args(argv)
-    if a.role == "sub":
-        return sub(a.key, a.out, a.connect, a.scenario)
-    return pub(a.key, a.rate, a.connect, a.scenario)
+    return sub(a.key, a.out, a.scenario) if a.role == "sub" else pub(a.key, a.rate, a.scenario)
 
 
 if __name__ == "__main__":

@@ -169,8 +169,13 @@ def prepare(opts: LaunchOptions) -> tuple[Scenario, Path]:
     return sc, out
 
 
+def zenoh_link_of(opts: LaunchOptions) -> str:
+    """The run's `--zenoh-link`, its default filled in."""
+    return opts.zenoh_link or ZENOH_LINKS[0]
+
+
 def _unix_links(opts: LaunchOptions) -> bool:
-    return not opts.inproc and not opts.secure and (opts.zenoh_link or ZENOH_LINKS[0]) == "unix"
+    return not opts.inproc and not opts.secure and zenoh_link_of(opts) == "unix"
 
 
 def router_endpoint(opts: LaunchOptions) -> str:
@@ -414,11 +419,9 @@ class MultiProcessFleet:
             self.operator.close()
         self.sup.stop(self.children_by_role["router"])
         if _unix_links(self.opts):  # the sockets of a child that was killed (a clean exit removes its own)
-            from agent.bus import remove_session_sockets
+            from agent.bus import sweep_stale_sockets
 
-            for child in self.sup.children:
-                if not child.alive():
-                    remove_session_sockets(child.pid)
+            sweep_stale_sockets()
 
 
 # ------------------------------------------------------------------------------------------ the command

@@ -180,12 +180,12 @@ def test_sessions_on_unix_sockets_listen_each_on_its_own_and_find_each_other(fle
 
 
 def test_sockets_left_by_killed_processes_are_removed_and_live_ones_kept(tmp_path):
-    """A session killed with SIGKILL leaves its socket and Zenoh's lock file. remove_session_sockets (the launcher,
-    for a child it saw die) takes a given pid's; sweep_stale_sockets (the launcher, before a run) takes those of
-    gone processes that refuse connections, and keeps one that still accepts or whose process exists."""
+    """A session killed with SIGKILL leaves its socket and Zenoh's lock file. sweep_stale_sockets (the launcher,
+    before a run and after its children stopped) takes those of gone processes that refuse connections, every
+    session's of a process, and keeps one that still accepts or whose process exists."""
     import subprocess
 
-    from agent.bus import remove_session_sockets, sweep_stale_sockets
+    from agent.bus import sweep_stale_sockets
 
     def dead_pid() -> int:
         p = subprocess.Popen(["true"])
@@ -207,8 +207,7 @@ def test_sockets_left_by_killed_processes_are_removed_and_live_ones_kept(tmp_pat
     live.bind(str(tmp_path / f"{dead_pid()}-0.sock"))  # as a process in another pid namespace would have it
     live.listen()
     try:
-        assert remove_session_sockets(killed, str(tmp_path)) == 4
-        assert sweep_stale_sockets(str(tmp_path)) == 2
+        assert sweep_stale_sockets(str(tmp_path)) == 2 + 4  # gone's socket and lock, and killed's two of each
         left = sorted(p.name for p in tmp_path.iterdir())
         assert left == sorted([f"{mine}-7.sock", f"{mine}-7.sock.lock", Path(live.getsockname()).name]), left
     finally:

@@ -153,6 +153,10 @@ class MavlinkLink:
         self.sent_setpoints = 0
         self.rx_messages = 0
         self.rx_errors = 0
+        # A frameless pipe (the lockstep's in-memory one) carries MAVLink messages unframed as well as datagrams:
+        # (msg_id, source system, source component, seq, payload at full length). The fast path's setpoints go
+        # out that way; the rest is framed by pymavlink as on any link.
+        self.frameless = bool(getattr(transport, "frameless", False))
 
     # ------------------------------------------------------------------------------------- receiving
 
@@ -165,6 +169,19 @@ class MavlinkLink:
         """Read everything pending, send the heartbeat when due, retransmit unanswered commands."""
         fast = self.fast
         for chunk in self.transport.recv():
+            if type(chunk) is tuple:  # an unframed message of a frameless pipe
+                msg_id, src, comp, seq, payload = chunk
+                spec = codec.RX.get(msg_id) if fast else None
+                if spec is not None:
+                    base = spec[2]
+                    self._handle_fast(msg_id, src, comp, None if base is None else base.unpack_from(payload), now)
+                    continue
+                # Anything else as the frame it would have been, for pymavlink to judge (signing, other ids).
+                cls = mav.mavlink_map.get(msg_id)
+                if cls is None:
+                    self.rx_errors += 1
+                    continue
+                chunk = codec.frame(seq, src, comp, msg_id, cls.crc_extra, payload)
             if fast and self.mav.buf_len() == 0:  # no partial frame waiting in pymavlink's parser
                 frames, off = codec.split(chunk)
                 for msg_id, src, comp, fields in frames:
@@ -425,9 +442,13 @@ class MavlinkLink:
         return True
 
     def _send_fast(self, cls, payload: bytes) -> None:
-        """Frame a packed payload with this link's sequence number and ids (what pymavlink's send does)."""
+        """Frame a packed payload with this link's sequence number and ids (what pymavlink's send does); on a
+        frameless pipe, hand it across unframed."""
         m = self.mav
-        self.transport.send(codec.frame(m.seq, m.srcSystem, m.srcComponent, cls.id, cls.crc_extra, payload))
+        if self.frameless:
+            self.transport.send_message(cls.id, m.srcSystem, m.srcComponent, m.seq, payload)
+        else:
+            self.transport.send(codec.frame(m.seq, m.srcSystem, m.srcComponent, cls.id, cls.crc_extra, payload))
         m.seq = (m.seq + 1) & 0xFF
 
     def close(self) -> None:

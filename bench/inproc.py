@@ -12,6 +12,10 @@ importable, unless FORMATION_SIM_NUMBA=0), "aot" (the module compiled ahead of t
 if missing) or "python". `--no-numba` and `--aot` are the older spellings of the last two. The one-off compile /
 load is done before the clock starts and reported as "kernel_load_s"; "kernel" says what ran. "host_speed": how fast
 this host ran interpreted Python and compiled code just before and just after the timed run (bench/host_speed.py).
+
+`--mavlink` chooses the agents' and sims' in-memory MAVLink pipes (launcher/inproc.py): "frameless" (the
+control-rate messages cross unframed, as `formation launch --inproc` runs them; the default) or "framed" (every
+message framed and parsed, as over UDP); "mavlink_pipe" in the JSON says which ran.
 """
 
 from __future__ import annotations
@@ -34,15 +38,19 @@ from launcher.sequence import Sequencer
 from sim import kernel, kernel_aot
 
 KERNELS = ("python", "numba", "aot")
+PIPES = ("frameless", "framed")
 
 
-def run(n: int, duration_s: float, rate_hz: float, sim_kernel: str | None = None, workers: int = 1) -> dict:
+def run(n: int, duration_s: float, rate_hz: float, sim_kernel: str | None = None, workers: int = 1,
+        mavlink_pipe: str = "frameless") -> dict:
     """sim_kernel: one of KERNELS, or None for numba's JIT when it is wanted and importable (FORMATION_SIM_NUMBA),
     plain Python otherwise. Forked workers inherit the coordinator's kernel."""
     if sim_kernel is None:
         sim_kernel = "numba" if kernel.numba_wanted(default=True) else "python"
     if sim_kernel not in KERNELS:
         raise ValueError(f"unknown sim kernel {sim_kernel!r} (one of {', '.join(KERNELS)})")
+    if mavlink_pipe not in PIPES:
+        raise ValueError(f"unknown MAVLink pipe {mavlink_pipe!r} (one of {', '.join(PIPES)})")
     t0 = time.perf_counter()
     if sim_kernel == "aot":
         ensure_aot_kernel()
@@ -53,7 +61,7 @@ def run(n: int, duration_s: float, rate_hz: float, sim_kernel: str | None = None
         path = Path(d) / "scenario.toml"
         write(path, n, duration_s=duration_s, rate_hz=rate_hz)
         sc = load_scenario(path)
-        fleet = make_fleet(sc, path, workers=workers)
+        fleet = make_fleet(sc, path, workers=workers, frameless=mavlink_pipe == "frameless")
         try:
             speed = SpeedWindow()
             t0_sim = fleet.now()
@@ -66,7 +74,8 @@ def run(n: int, duration_s: float, rate_hz: float, sim_kernel: str | None = None
             fleet.close()
     res = {"vehicles": n, "sim_seconds": round(sim, 2), "wall_seconds": round(wall, 3),
            "realtime_factor": round(sim / wall, 2), "kernel": kernel.BACKEND,
-           "kernel_load_s": round(load_s, 3), "workers": getattr(fleet, "workers", 1), "host_speed": host_speed}
+           "kernel_load_s": round(load_s, 3), "workers": getattr(fleet, "workers", 1), "mavlink_pipe": mavlink_pipe,
+           "host_speed": host_speed}
     if res["workers"] > 1:  # how evenly the work was split: each worker's rounds, and the coordinator's waits
         res["worker_round_ms"] = [round(1e3 * b / max(1, fleet.rounds), 3) for b in fleet.busy_s]
         res["coordinator_wait_ms"] = round(1e3 * fleet.wait_s / max(1, fleet.rounds), 3)
@@ -84,9 +93,11 @@ def main(argv=None) -> int:
     ap.add_argument("--aot", dest="kernel", action="store_const", const="aot",
                     help="= --kernel aot (the module of formation-sim --build-kernel, built first if missing)")
     ap.add_argument("--workers", type=at_least(1), default=1, help="processes the vehicles are split over (default 1)")
+    ap.add_argument("--mavlink", choices=PIPES, default="frameless",
+                    help="the in-memory MAVLink pipes: control-rate messages unframed (default) or all framed")
     ap.add_argument("--json", action="store_true")
     args = ap.parse_args(argv)
-    res = run(args.vehicles, args.duration, args.rate, args.kernel, args.workers)
+    res = run(args.vehicles, args.duration, args.rate, args.kernel, args.workers, args.mavlink)
     print(json.dumps(res) if args.json else
           f"{res['vehicles']} vehicles: {res['sim_seconds']} s simulated in {res['wall_seconds']} s wall "
           f"= {res['realtime_factor']}x real time ({res['workers']} worker{'s' if res['workers'] > 1 else ''})")

@@ -2,9 +2,15 @@
 
 The same `agent.loop.Agent` (controller, neighbour table, phases, MAVLink link) and the same
 `sim.autopilot.SimAutopilot` (physics, PX4-like flight control and MAVLink handling) as the multi-process
-run; only the transports differ: MAVLink bytes go through in-memory datagram pipes, Zenoh through
-`agent.bus.MemoryHub`, and one manual clock is stepped: physics up to the next control instant, then every
-agent ticks once at that instant. Deterministic, and far faster than real time.
+run; only the transports differ: MAVLink goes through in-memory pipes, Zenoh through `agent.bus.MemoryHub`, and
+one manual clock is stepped: physics up to the next control instant, then every agent ticks once at that instant.
+Deterministic, and far faster than real time.
+
+The pipes are frameless (sim/transport.py): the telemetry streams and the setpoints cross as their packed
+payloads, without the header, zero truncation and CRC that guard a real link and in one process guard against
+nothing (without them the lockstep runs 1.15-1.18x faster: docs/PERFORMANCE.md). Each side still packs and unpacks
+MAVLink's wire encoding with its own codec, and everything else (heartbeats, commands, acks) is framed as on a
+socket. `frameless=False` frames everything, as over UDP: the same flight to the bit (tests/test_inproc_workers.py).
 
 `--workers K` (K > 1) splits the vehicles over K processes in the same lockstep: launcher/inproc_workers.py
 (states cross workers one control period late). K = 1 is this module's single-process fleet, unchanged.
@@ -31,11 +37,13 @@ from sim.transport import MemoryTransport
 T0_S = 1000.0  # the lockstep run clock starts here (any value; not 0, so no "unset" look-alike)
 
 
-def add_vehicle(sc: Scenario, scenario_file: Path, v, hub: MemoryHub, clock, sims: list, agents: list) -> None:
-    """One vehicle of a lockstep fleet: its sim (none for a virtual leader) and agent over memory pipes."""
+def add_vehicle(sc: Scenario, scenario_file: Path, v, hub: MemoryHub, clock, sims: list, agents: list,
+                frameless: bool = True) -> None:
+    """One vehicle of a lockstep fleet: its sim (none for a virtual leader) and agent over a memory pipe
+    (frameless: see the module's docstring)."""
     link = None
     if v.role != "virtual":
-        sim_end, agent_end = MemoryTransport.pair()
+        sim_end, agent_end = MemoryTransport.pair(frameless)
         sims.append(SimAutopilot(load_sim_config(scenario_file, v.id), sim_end, clock))
         link = MavlinkLink(agent_end, clock, sysid=v.id, **link_frame_options(sc, v.id))
     bus = hub.bus(v.id, [e.parent for e in sc.parents(v.id)])
@@ -70,7 +78,7 @@ class LockstepIO:
 class InProcFleet(LockstepIO):
     """FleetIO for the lockstep mode. `advance` steps the whole fleet; `snapshot` reads the memory hub."""
 
-    def __init__(self, sc: Scenario, scenario_file: Path, recorder=None):
+    def __init__(self, sc: Scenario, scenario_file: Path, recorder=None, frameless: bool = True):
         self.sc = sc
         self.clock = ManualClock(T0_S)
         self.epoch = T0_S
@@ -84,7 +92,7 @@ class InProcFleet(LockstepIO):
         self.sims: list[SimAutopilot] = []
         self.agents: list[Agent] = []
         for v in sc.vehicles:
-            add_vehicle(sc, scenario_file, v, self.hub, self.clock, self.sims, self.agents)
+            add_vehicle(sc, scenario_file, v, self.hub, self.clock, self.sims, self.agents, frameless)
         self.period_s = 1.0 / sc.control.rate_hz
         self.next_tick_t = T0_S
 
@@ -133,16 +141,17 @@ class InProcFleet(LockstepIO):
             a.bus.close()
 
 
-def make_fleet(sc: Scenario, scenario_file: Path, recorder=None, workers: int = 1):
+def make_fleet(sc: Scenario, scenario_file: Path, recorder=None, workers: int = 1, frameless: bool = True):
     """The lockstep FleetIO: this process alone for workers = 1 (the original path), else K worker processes.
-    The caller closes it (`fleet.close()`), which for workers > 1 also waits for the processes to exit."""
+    frameless: the MAVLink pipes' kind (module docstring). The caller closes it (`fleet.close()`), which for
+    workers > 1 also waits for the processes to exit."""
     if workers < 1:
         raise ValueError(f"workers must be >= 1, got {workers}")
     if workers == 1:
-        return InProcFleet(sc, scenario_file, recorder)
+        return InProcFleet(sc, scenario_file, recorder, frameless)
     from launcher.inproc_workers import WorkerFleet
 
-    return WorkerFleet(sc, scenario_file, recorder, workers)
+    return WorkerFleet(sc, scenario_file, recorder, workers, frameless=frameless)
 
 
 def run_inproc(sc: Scenario, out: Path, opts, view) -> Timeline:

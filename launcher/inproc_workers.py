@@ -97,7 +97,7 @@ class _Shard:
     a placeholder bus on the local hub (created in scenario order, as with K = 1), so liveliness and clock pings
     behave as in one process; their states are injected with `MemoryHub.put_state`."""
 
-    def __init__(self, sc: Scenario, scenario_file: Path, vids: list[int], t0: float):
+    def __init__(self, sc: Scenario, scenario_file: Path, vids: list[int], t0: float, frameless: bool = True):
         local = set(vids)
         remote_parents = {e.parent for v in vids for e in sc.parents(v)} - local
         self.clock = ManualClock(t0)
@@ -110,7 +110,7 @@ class _Shard:
             if v.id in remote_parents:
                 self.hub.bus(v.id, ())
             if v.id in local:
-                add_vehicle(sc, scenario_file, v, self.hub, self.clock, self.sims, self.agents)
+                add_vehicle(sc, scenario_file, v, self.hub, self.clock, self.sims, self.agents, frameless)
 
     def round(self, states, commands, pending_end, t):
         """States from other workers (published at the previous tick: the clock still reads that tick), the
@@ -148,7 +148,7 @@ def _first_non_finite(agents) -> int | None:
     return None
 
 
-def _worker_main(conn, others, sc, scenario_file, vids, t0, backend, ppid) -> None:
+def _worker_main(conn, others, sc, scenario_file, vids, t0, backend, ppid, frameless) -> None:
     signal.signal(signal.SIGINT, signal.SIG_IGN)
     set_parent_death_signal(signal.SIGKILL)  # when the coordinator dies, even by SIGKILL (pipe EOF covers the rest)
     if os.getppid() != ppid:  # the coordinator died before PDEATHSIG was set
@@ -160,7 +160,7 @@ def _worker_main(conn, others, sc, scenario_file, vids, t0, backend, ppid) -> No
 
         kernel_aot.use(backend)
     try:
-        shard = _Shard(sc, scenario_file, vids, t0)
+        shard = _Shard(sc, scenario_file, vids, t0, frameless)
     except Exception as exc:
         conn.send(("error", f"{type(exc).__name__}: {exc}", traceback.format_exc()))
         return
@@ -188,7 +188,8 @@ def _worker_main(conn, others, sc, scenario_file, vids, t0, backend, ppid) -> No
 class WorkerFleet(LockstepIO):
     """FleetIO for the lockstep mode over K worker processes (see the module docstring)."""
 
-    def __init__(self, sc: Scenario, scenario_file: Path, recorder=None, workers: int = 2, local: bool = True):
+    def __init__(self, sc: Scenario, scenario_file: Path, recorder=None, workers: int = 2, local: bool = True,
+                 frameless: bool = True):
         self.sc = sc
         self.clock = ManualClock(T0_S)
         self.epoch = T0_S
@@ -228,13 +229,13 @@ class WorkerFleet(LockstepIO):
                 ours, theirs = ctx.Pipe()
                 p = ctx.Process(target=_worker_main, name=f"formation-inproc-worker-{w}", daemon=True,
                                 args=(theirs, list(self.conns.values()) + [ours], sc, scenario_file, block, T0_S,
-                                      kernel.BACKEND, os.getpid()))
+                                      kernel.BACKEND, os.getpid(), frameless))
                 p.start()
                 theirs.close()
                 self.conns[w] = ours
                 self.procs[w] = p
             if local:  # after the forks: the children need no copy of it
-                self._local = _Shard(sc, scenario_file, self.blocks[0], T0_S)
+                self._local = _Shard(sc, scenario_file, self.blocks[0], T0_S, frameless)
             for w in self.conns:
                 self._recv(w)  # "ok": every shard built (or a one-line error)
         except BaseException:

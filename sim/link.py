@@ -55,6 +55,17 @@ def _fast_values(data: bytes):
     return msg_id, crc, spec[3].unpack_from(data[10:-2] + spec[2])
 
 
+def _frame(seq: int, system: int, component: int, msg_id: int, crc_extra: int, payload: bytes) -> bytes:
+    """One unsigned MAVLink 2 frame of a packed payload, byte for byte as pymavlink's pack (trailing zeros
+    stripped, the CRC over the header after the magic byte and the payload, then crc_extra)."""
+    payload = payload.rstrip(b"\0") or payload[:1]
+    # The header is packed without its magic byte and joined to the payload once (1.37 -> 1.0 us against CRCs
+    # over three pieces).
+    body = _HEADER_TAIL.pack(len(payload), 0, 0, seq, system, component, msg_id & 0xFFFF, msg_id >> 16) + payload
+    crc = _MCRF4XX(_BYTE[crc_extra], _MCRF4XX(body, 0xFFFF))
+    return b"".join((_MAGIC_V2, body, _CRC.pack(crc)))
+
+
 def _count_fast(mav, n: int) -> None:
     """The parser counters pymavlink updates for one good frame of n bytes."""
     mav.total_bytes_received += n
@@ -156,11 +167,15 @@ class Link:
         # datagram (Mavlink::send_bytes / send_finish); so does this link when `batch` is on: frames queue
         # until `flush()` (SimAutopilot.advance calls it at its end) or until the next would pass BATCH_BYTES.
         self.batch = False
+        # A frameless pipe (sim/transport.py; the lockstep's) takes the fast path's messages unframed, and every
+        # frame as it is made: batching is for a network's datagrams, and unbatched, framed and unframed messages
+        # keep their order.
+        self.frameless = bool(getattr(transport, "frameless", False))
         self._out: list[bytes] = []
         self._out_len = 0
 
     def _emit(self, frame: bytes) -> None:
-        if not self.batch:
+        if not self.batch or self.frameless:
             self.transport.send(frame)
             return
         if self._out_len + len(frame) > BATCH_BYTES:
@@ -191,18 +206,16 @@ class Link:
     def send_payload(self, msg_id: int, crc_extra: int, payload: bytes) -> None:
         """Frame and send one MAVLink 2 message from its packed payload, byte for byte as pymavlink's pack
         (trailing zeros stripped, CRC with crc_extra, this link's sequence number) without building a message
-        object: the telemetry hot path (LOCAL_POSITION_NED, ATTITUDE_QUATERNION at the control rate)."""
+        object: the telemetry hot path (LOCAL_POSITION_NED, ATTITUDE_QUATERNION at the control rate). On a
+        frameless pipe the payload goes unframed (`payload` at full length, as the stream packers give it)."""
         mav = self.mav
-        payload = payload.rstrip(b"\0") or payload[:1]
         seq = mav.seq
-        # The CRC runs over the header after the magic byte and the payload, then crc_extra: the header is packed
-        # without its magic byte and joined to the payload once (1.37 -> 1.0 us against CRCs over three pieces).
-        body = _HEADER_TAIL.pack(len(payload), 0, 0, seq, mav.srcSystem, mav.srcComponent, msg_id & 0xFFFF,
-                                 msg_id >> 16) + payload
-        crc = _MCRF4XX(_BYTE[crc_extra], _MCRF4XX(body, 0xFFFF))
         mav.seq = (seq + 1) & 0xFF
-        self._emit(b"".join((_MAGIC_V2, body, _CRC.pack(crc))))
         self.sent += 1
+        if self.frameless:
+            self.transport.send_message(msg_id, mav.srcSystem, mav.srcComponent, seq, payload)
+        else:
+            self._emit(_frame(seq, mav.srcSystem, mav.srcComponent, msg_id, crc_extra, payload))
 
     def pull(self) -> None:
         """Read every datagram pending in the transport into this link's inbox, unhandled."""
@@ -260,6 +273,20 @@ class Link:
         # may then be refused), no parser callback to call.
         fast = self.fast_receive and mav.signing.secret_key is None and mav.callback is None
         for data in self._take(until_s):
+            if type(data) is tuple:  # an unframed message of a frameless pipe
+                msg_id, system, component, seq, payload = data
+                fn = values_handlers.get(msg_id) if values_handlers and fast else None
+                spec = _FAST_RX.get(msg_id)
+                if fn is not None and spec is not None:
+                    _count_fast(mav, len(payload) + _V2_OVERHEAD)
+                    out.append((fn, spec[3].unpack_from(payload)))
+                    continue
+                # Anything else as the frame it would have been: pymavlink judges it (signing, the message objects).
+                cls = mavlink.mavlink_map.get(msg_id)
+                if cls is None:
+                    self.bad += 1
+                    continue
+                data = _frame(seq, system, component, msg_id, cls.crc_extra, payload)
             if fast and len(mav.buf) == mav.buf_index:  # nothing of an earlier datagram pending in pymavlink
                 r = _fast_values(data)
                 if r is not None:

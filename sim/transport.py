@@ -4,6 +4,13 @@ Duck type: `send(data: bytes) -> None`, `recv() -> list[bytes]` (non-blocking, a
 optionally `recv_timed() -> list[(arrival, bytes)]`: each datagram with the wall-clock time (Unix seconds) at which
 it arrived, or None where the transport cannot tell. A transport whose `stamps_arrivals` is true stamps every
 datagram, so its reader may read late and still act on each datagram as of its arrival (sim.main.run_many).
+
+A frameless pipe (`frameless` true: the lockstep's MemoryTransport) also carries MAVLink messages without their
+framing: `send_message(msg_id, system, component, seq, payload)` queues the tuple, `recv` gives it in its place
+among the datagrams. The payload is the message's packed payload at full length (MAVLink's wire encoding of its
+fields: float32 stays float32); only the link layer's header, zero truncation and CRC are skipped, which in one
+process guard against nothing. Both ends are this project's links, each with its own codec (sim/link.py,
+agent/mavlink_link.py); anything that must be framed (signing) is framed.
 """
 
 from __future__ import annotations
@@ -100,17 +107,19 @@ class UdpTransport:
 
 
 class MemoryTransport:
-    """One end of an in-memory datagram pipe; `pair()` gives both ends."""
+    """One end of an in-memory datagram pipe; `pair()` gives both ends. frameless: the pipe also carries unframed
+    messages (the module's docstring), as the lockstep's does; off, it carries datagrams only, as a socket does."""
 
     stamps_arrivals = False  # in lockstep a datagram is read in the step it was sent: no time to tell
 
-    def __init__(self):
-        self.inbox: deque[bytes] = deque()
+    def __init__(self, frameless: bool = False):
+        self.inbox: deque[bytes | tuple[int, int, int, int, bytes]] = deque()
         self.peer: MemoryTransport | None = None
+        self.frameless = frameless
 
     @staticmethod
-    def pair() -> tuple[MemoryTransport, MemoryTransport]:
-        a, b = MemoryTransport(), MemoryTransport()
+    def pair(frameless: bool = False) -> tuple[MemoryTransport, MemoryTransport]:
+        a, b = MemoryTransport(frameless), MemoryTransport(frameless)
         a.peer, b.peer = b, a
         return a, b
 
@@ -118,10 +127,17 @@ class MemoryTransport:
         if self.peer is not None:
             self.peer.inbox.append(bytes(data))
 
-    def recv(self) -> list[bytes]:
+    def send_message(self, msg_id: int, system: int, component: int, seq: int, payload: bytes) -> None:
+        """One MAVLink message unframed (frameless pipes only): payload packed at full length."""
+        if not self.frameless:
+            raise TypeError("send_message on a pipe that carries datagrams only")
+        if self.peer is not None:
+            self.peer.inbox.append((msg_id, system, component, seq, payload))
+
+    def recv(self) -> list:
         out = list(self.inbox)
         self.inbox.clear()
         return out
 
-    def recv_timed(self) -> list[tuple[float | None, bytes]]:
+    def recv_timed(self) -> list[tuple[float | None, bytes | tuple]]:
         return [(None, data) for data in self.recv()]

@@ -24,6 +24,7 @@ from launcher.inproc import InProcFleet, make_fleet
 from launcher.inproc_workers import WorkerFleet, partition
 from launcher.liveview import formation_error
 from launcher.sequence import RunAborted, Sequencer
+from sim.transport import MemoryTransport
 
 ROOT = Path(__file__).resolve().parents[1]
 TRIANGLE = ROOT / "tests" / "scenarios" / "short-triangle.toml"
@@ -73,11 +74,12 @@ class Rec:
         self.rows.append((key, m, t))
 
 
-def fly(path: Path, workers: int, local: bool = True):
+def fly(path: Path, workers: int, local: bool = True, frameless: bool = True):
     """Fly the scenario; return (recorder rows, positions at the end of the formation phase, formation error)."""
     sc = load_scenario(path)
     rec = Rec()
-    fleet = make_fleet(sc, path, rec, workers) if local else WorkerFleet(sc, path, rec, workers, local=False)
+    fleet = (make_fleet(sc, path, rec, workers, frameless) if local
+             else WorkerFleet(sc, path, rec, workers, local=False, frameless=frameless))
     assert isinstance(fleet, InProcFleet if workers == 1 else WorkerFleet)
     end = {}
 
@@ -120,6 +122,38 @@ def test_two_workers_are_deterministic_and_agree_with_one_process(six):
     assert [r[0] for r in rows1] == [r[0] for r in rows2]  # the same samples in the same order
     for vid in p1:
         assert math.dist(p1[vid], p2[vid]) < 0.03, (vid, p1[vid], p2[vid])
+
+
+def test_frameless_pipes_fly_the_framed_flight_to_the_bit(six, monkeypatch):
+    """The lockstep's MAVLink pipes hand the control-rate messages across unframed (launcher/inproc.py): every
+    recorded sample (each vehicle's states and statuses, every command) and every end position equal those of
+    pipes that frame everything, as UDP does, in one process and over two workers."""
+    carried = {"unframed": 0, "datagrams": 0}
+    send, send_message = MemoryTransport.send, MemoryTransport.send_message
+
+    def count_send(self, data):
+        carried["datagrams"] += 1
+        send(self, data)
+
+    def count_message(self, *message):
+        carried["unframed"] += 1
+        send_message(self, *message)
+
+    monkeypatch.setattr(MemoryTransport, "send", count_send)
+    monkeypatch.setattr(MemoryTransport, "send_message", count_message)
+    rows, p, fe = fly(six, 1)
+    unframed, datagrams = carried["unframed"], carried["datagrams"]
+    rows_framed, p_framed, _ = fly(six, 1, frameless=False)
+    assert fe < 0.1, fe
+    assert len(rows) > 1000 and rows == rows_framed and p == p_framed
+    # 6 vehicles x ~15 s: every telemetry stream (~128 messages a second) and the setpoints (50) went unframed
+    # (11748 here); the rest framed: the agents' heartbeats, commands and their acks (168). Framed, the same
+    # traffic took ~6000 datagrams (a sim batches its frames per advance) and nothing went unframed.
+    assert unframed > 6 * 12 * 140 and datagrams < unframed / 20, carried
+    assert carried["unframed"] == unframed and carried["datagrams"] > 10 * datagrams, carried
+    rows2, p2, _ = fly(six, 2)
+    rows2_framed, p2_framed, _ = fly(six, 2, frameless=False)
+    assert rows2 == rows2_framed and p2 == p2_framed
 
 
 def test_three_workers_route_a_state_to_two_others(six):

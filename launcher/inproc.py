@@ -8,7 +8,7 @@ Deterministic, and far faster than real time.
 
 The pipes are frameless (sim/transport.py): the telemetry streams and the setpoints cross as their packed
 payloads, without the header, zero truncation and CRC that guard a real link and in one process guard against
-nothing (without them the lockstep runs 1.15-1.18x faster: docs/PERFORMANCE.md). Each side still packs and unpacks
+nothing (without them the lockstep runs 1.12-1.18x faster: docs/PERFORMANCE.md). Each side still packs and unpacks
 MAVLink's wire encoding with its own codec, and everything else (heartbeats, commands, acks) is framed as on a
 socket. `frameless=False` frames everything, as over UDP: the same flight to the bit (tests/test_inproc_workers.py).
 

@@ -31,6 +31,7 @@ from pathlib import Path
 from pymavlink.dialects.v20 import common as mavlink
 
 from bench.host_steal import StealWindow
+from bench.scale import cpu_s, thread_cpu_ns
 from launcher.argtypes import positive
 from launcher.supervise import dies_with_this_process
 from sim.config import Model, SimConfig
@@ -66,11 +67,8 @@ def free_running(seconds: float) -> dict:
 def _cpu_s(pid: int) -> float:
     """CPU seconds of the process: the scheduler's ns counters of all its threads (/proc/<pid>/stat's
     10 ms ticks alone are +-0.17 points over a 6 s window), falling back to utime + stime."""
-    try:
-        return sum(int(p.read_text().split()[0]) for p in Path(f"/proc/{pid}/task").glob("*/schedstat")) * 1e-9
-    except (OSError, ValueError, IndexError):
-        fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
-        return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
+    threads = thread_cpu_ns(pid)
+    return sum(ns for _, ns in threads.values()) * 1e-9 if threads else cpu_s(pid)
 
 
 class _UdpClient:

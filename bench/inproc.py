@@ -7,9 +7,11 @@ landing) on a generated N-vehicle scenario at 1 kHz physics and reports simulate
 "worker_round_ms" is each worker's mean round (the coordinator's own block first) and "coordinator_wait_ms" the
 mean wait for the children after its own round: the cost of an uneven split and of the pipe.
 
-`--kernel` chooses what runs the simulator's inner loop (sim.kernel): "numba" (its JIT; the default when numba is
-importable, unless FORMATION_SIM_NUMBA=0), "aot" (the module compiled ahead of time, sim.kernel_aot; built first
-if missing) or "python". `--no-numba` and `--aot` are the older spellings of the last two. The one-off compile /
+`--kernel` chooses what runs the simulator's inner loop (sim.kernel): "aot" (the module compiled ahead of time,
+sim.kernel_aot, built first if missing: what `formation launch --inproc` runs once it is built; the default from
+the twenty-fourth pass when the module is built or numba is there to build it, unless FORMATION_SIM_NUMBA=0),
+"numba" (its JIT: the default up to the twenty-third pass; its dispatch costs ~1.4 us a call more) or "python".
+`--no-numba` and `--aot` are the older spellings of "python" and "aot". The one-off compile /
 load is done before the clock starts and reported as "kernel_load_s"; "kernel" says what ran. "host_speed": how fast
 this host ran interpreted Python and compiled code just before and just after the timed run (bench/host_speed.py).
 
@@ -21,6 +23,7 @@ message framed and parsed, as over UDP); "mavlink_pipe" in the JSON says which r
 from __future__ import annotations
 
 import argparse
+import importlib.util
 import json
 import sys
 import tempfile
@@ -41,12 +44,21 @@ KERNELS = ("python", "numba", "aot")
 PIPES = ("frameless", "framed")
 
 
+def default_kernel() -> str:
+    """"aot" when the compiled module is built or numba is importable to build it, unless FORMATION_SIM_NUMBA=0 (the
+    older switch, which then means plain Python, as it did); "python" otherwise."""
+    if not kernel.numba_wanted(default=True):
+        return "python"
+    if importlib.util.find_spec("numba") is not None or kernel_aot.load(kernel_aot.kernel_dir()) is not None:
+        return "aot"
+    return "python"
+
+
 def run(n: int, duration_s: float, rate_hz: float, sim_kernel: str | None = None, workers: int = 1,
         mavlink_pipe: str = "frameless") -> dict:
-    """sim_kernel: one of KERNELS, or None for numba's JIT when it is wanted and importable (FORMATION_SIM_NUMBA),
-    plain Python otherwise. Forked workers inherit the coordinator's kernel."""
+    """sim_kernel: one of KERNELS, or None for `default_kernel()`. Forked workers inherit the coordinator's kernel."""
     if sim_kernel is None:
-        sim_kernel = "numba" if kernel.numba_wanted(default=True) else "python"
+        sim_kernel = default_kernel()
     if sim_kernel not in KERNELS:
         raise ValueError(f"unknown sim kernel {sim_kernel!r} (one of {', '.join(KERNELS)})")
     if mavlink_pipe not in PIPES:
@@ -88,7 +100,8 @@ def main(argv=None) -> int:
     ap.add_argument("--duration", type=positive(), default=20.0, help="formation phase, s (plus take-off/landing)")
     ap.add_argument("--rate", type=at_least(1.0, float, 1000.0), default=50.0, help="control rate, Hz")
     ap.add_argument("--kernel", choices=KERNELS, default=None,
-                    help="what runs the sims' inner loop (default: numba's JIT if importable, else python)")
+                    help="what runs the sims' inner loop (default: the compiled module, built first if missing, "
+                         "when numba or the module is there; else python)")
     ap.add_argument("--no-numba", dest="kernel", action="store_const", const="python", help="= --kernel python")
     ap.add_argument("--aot", dest="kernel", action="store_const", const="aot",
                     help="= --kernel aot (the module of formation-sim --build-kernel, built first if missing)")

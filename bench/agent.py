@@ -148,7 +148,7 @@ def tick_sections(scenario_path: Path, tmp: Path, flight_s: float) -> dict:
     from launcher.sequence import Sequencer
 
     sc = load_scenario(scenario_path)
-    fleet = InProcFleet(sc, scenario_path)
+    fleet = InProcFleet(sc, scenario_path, frameless=False)  # framed, as the real-time agent's UDP link is
     try:
         with ts.installed(VID) as timer:
             Sequencer(sc, fleet, poll_s=0.1).run()
@@ -190,7 +190,8 @@ def tick_cpu(scenario_path: Path) -> dict:
     sc = load_scenario(scenario_path)
     out = {}
     for name, (gap_s, spinning) in TICK_GAPS.items():
-        fleet = InProcFleet(sc, scenario_path)
+        # Framed MAVLink pipes: the tick does the work of a real-time agent's tick over UDP, as in earlier passes.
+        fleet = InProcFleet(sc, scenario_path, frameless=False)
         agent = next(a for a in fleet.agents if a.vid == VID)
         tick, cpu_ns = agent.tick, []
         gap = _spinner(gap_s) if spinning else (lambda gap_s=gap_s: time.sleep(gap_s)) if gap_s else None

@@ -132,6 +132,7 @@ def test_agent_shape():
         us = sec["us_per_tick"]
         assert sec["ticks"] > 10 and us["tick"] > 0 and us["controller (the control law)"] > 0, where
         assert f"link.poll: transport recv ({transport})" in us and f"link.poll: transport recv ({other})" not in us
+        assert us["link.poll: frames split"] > 0, where  # framed in lockstep too: the real-time agent's work
         top = ("link.poll", "states: decoded and checked", "controller (the control law)", "setpoint sent",
                "own state published")
         assert sum(us[k] for k in top) <= us["tick"] * 1.01, where  # sections inside the tick, not beside it

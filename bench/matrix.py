@@ -172,13 +172,12 @@ def _is_row(row) -> bool:
     return isinstance(row.get("error"), str)
 
 
-def report(path: Path, figure: Path | None) -> str:
-    rows = load_rows(path)
-    ok = [r for r in rows if "result" in r]
-    lines = []
-    scale = {}
-    for r in ok:
-        if r["bench"] == "scale":
+def scale_runs(rows: list[dict]) -> dict[tuple, list[dict]]:
+    """The scale results of these rows by configuration: (N, rate Hz, topology label, vehicles per sim process,
+    agents per process) -> the runs' results. The label is the table's ("router, onboard agents, aot sims")."""
+    scale: dict[tuple, list[dict]] = {}
+    for r in rows:
+        if r["bench"] == "scale" and "result" in r:
             res = r["result"]
             topo = (res.get("topology", "mesh") + (", onboard agents" if res.get("onboard_agents") else "")
                     + (f", {res['sim_kernel']} sims" if res.get("sim_kernel", "python") != "python" else "")
@@ -187,6 +186,14 @@ def report(path: Path, figure: Path | None) -> str:
             key = (res["vehicles"], res["rate_hz"], topo, res.get("sims_per_process", 1),
                    res.get("agents_per_process", 1))
             scale.setdefault(key, []).append(res)
+    return scale
+
+
+def report(path: Path, figure: Path | None) -> str:
+    rows = load_rows(path)
+    ok = [r for r in rows if "result" in r]
+    lines = []
+    scale = scale_runs(ok)
     lines.append("| N | rate Hz | topology | vehicles per sim / agent process | runs | achieved min / p50 Hz | "
                  "misses % | state age p50 / p99 / max ms | "
                  "e2e p50 / p99 ms | CPU agent / sim / total % | RSS agent / sim MB | Zenoh one-way p50 / p99 us "
@@ -278,6 +285,26 @@ def report(path: Path, figure: Path | None) -> str:
     return "\n".join(lines)
 
 
+def _topology(label: str) -> tuple[str, str]:
+    """A table row's topology label as (mesh | router, its variant: "onboard agents", "aot sims", both, or "").
+    The agents' tick stagger is no variant: it is `formation launch`'s default, and every row since 756667a has it."""
+    base, *rest = label.split(", ")
+    return base, ", ".join(p for p in rest if not p.startswith("stagger "))
+
+
+def figure_curves(scale: dict) -> dict[float, dict[int, list[dict]]]:
+    """The figure's curves: per control rate, N -> the runs of PX4 SITL's shape with the default agents and plain
+    sims (a sim and an agent process each); the router's rows where the matrix has both (16 at 100 Hz), the mesh
+    otherwise. The onboard agents' and the compiled sims' rows are marked apart."""
+    curves: dict[float, dict[int, list[dict]]] = {}
+    for (n, hz, label, k, ka), runs in scale.items():
+        topo, variant = _topology(label)
+        best = curves.setdefault(hz, {})
+        if k == 1 and ka == 1 and not variant and topo in ("mesh", "router") and (n not in best or topo == "router"):
+            best[n] = runs
+    return curves
+
+
 def _figure(scale: dict, path: Path) -> None:
     import matplotlib
 
@@ -285,13 +312,9 @@ def _figure(scale: dict, path: Path) -> None:
     import matplotlib.pyplot as plt
 
     fig, (ax1, ax2) = plt.subplots(1, 2, figsize=(10, 4))
+    curves = figure_curves(scale)
     for hz, marker, color in ((100.0, "o", "tab:blue"), (50.0, "s", "tab:red")):
-        # one curve per rate: the router rows where the matrix has both (16 at 100 Hz), the mesh otherwise
-        best = {}
-        for (n, h, topo, k, ka), r in scale.items():
-            # the default agents and plain sims only: the onboard agents' and the compiled sims' rows are marked apart
-            if h == hz and k == 1 and ka == 1 and topo in ("mesh", "router") and (n not in best or topo == "router"):
-                best[n] = r
+        best = curves.get(hz, {})
         ns = sorted(best)
         if not ns:
             continue
@@ -315,12 +338,12 @@ def _figure(scale: dict, path: Path) -> None:
                     label="total, several vehicles per process" if i == 0 else None)
         ax1.annotate(f"{k}/sim {ka}/agent, {hz:g} Hz", (n, _med(r, "cpu_percent", "total")), fontsize=6,
                      xytext=(4, -8), textcoords="offset points")
-    variants = sorted((key, r) for key, r in scale.items() if key[3] == 1 and key[4] == 1 and "," in key[2])
+    variants = sorted((key, r) for key, r in scale.items() if key[3] == 1 and key[4] == 1 and _topology(key[2])[1])
     for i, ((n, hz, topo, _k, _ka), r) in enumerate(variants):  # onboard agents, compiled sims: one sim each
         ax1.scatter([n], [_med(r, "cpu_percent", "total")], marker="^", s=50, zorder=3,
                     color="tab:blue" if hz == 100.0 else "tab:red" if hz == 50.0 else "tab:green",
                     label="total, onboard agents or compiled sims" if i == 0 else None)
-        ax1.annotate(topo.split(", ", 1)[1] + f", {hz:g} Hz", (n, _med(r, "cpu_percent", "total")), fontsize=6,
+        ax1.annotate(_topology(topo)[1] + f", {hz:g} Hz", (n, _med(r, "cpu_percent", "total")), fontsize=6,
                      xytext=(4, 2), textcoords="offset points")
     ax1.axhline(200, color="grey", lw=0.8)
     ax1.set_xlabel("vehicles N (N agents + N sims)")

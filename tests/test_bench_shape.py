@@ -250,6 +250,24 @@ def test_matrix_report_keys_onboard_agents_and_compiled_sims_apart(tmp_path, cap
     assert "/ 123.4 |" in table[1] and fig.stat().st_size > 10_000
 
 
+def test_matrix_figure_draws_the_rows_whose_agents_tick_parents_first():
+    """Every scale row since 756667a carries the launcher's tick stagger: the figure's curves (PX4 SITL's shape,
+    the default agents, plain sims) are still those rows, with the router's at 16 @ 100 Hz where both exist; the
+    onboard agents and the compiled sims stay off the curves. The twenty-fifth pass's figure came out empty without."""
+    from bench import matrix
+
+    rows = matrix.load_rows(ROOT / "bench/results/perf-session25-matrix.jsonl")
+    curves = matrix.figure_curves(matrix.scale_runs(rows))
+    assert sorted(curves[100.0]) == [4, 8, 16] and sorted(curves[50.0]) == [4, 8, 16, 32]
+    assert sorted(curves[20.0]) == [48]
+    assert [r["topology"] for r in curves[100.0][16]] == ["router"] * 3
+    for runs in (run for by_n in curves.values() for run in by_n.values()):
+        assert all(r["tick_stagger_ms"] == 1.0 and not r["onboard_agents"] and r["sim_kernel"] == "python"
+                   and r["sims_per_process"] == 1 and r["agents_per_process"] == 1 for r in runs)
+    assert matrix._topology("router, onboard agents, aot sims, stagger 1 ms") == ("router", "onboard agents, aot sims")
+    assert matrix._topology("mesh, stagger 1 ms") == ("mesh", "")
+
+
 def test_matrix_report_gives_the_host_speed_of_the_runs_that_have_it(tmp_path, capsys):
     from bench import matrix
 

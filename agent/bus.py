@@ -187,7 +187,8 @@ def zenoh_error_text(exc: BaseException) -> str:
 # less per agent in 6 alternated rounds, the state age's tails no longer (docs/PERFORMANCE.md, eighteenth pass).
 # Several agents in one process keep Zenoh's defaults: their session carries all of them (thirteenth pass: 128
 # against 120 % at 4 per process).
-# The launcher's own router on the vehicles' machine gets it too (launcher.launch.router_environment).
+# The launcher's own router on the vehicles' machine gets it too, with two workers above 32 agent processes
+# (launcher.launch.router_environment).
 ONE_AGENT_ZENOH_RUNTIME = "(app: (handover: net), acc: (handover: net), tx: (handover: net), rx: (handover: net))"
 
 

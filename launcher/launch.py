@@ -248,28 +248,43 @@ def agent_environment(env: dict[str, str], ids: list[int], inherited: dict[str, 
     """The variables an agent process of the vehicles `ids` is given on top of this process's environment
     (`inherited`, default os.environ): `env`, and for one vehicle the onboard unit's ZENOH_RUNTIME (Zenoh's runtimes
     on one thread, agent.bus.ONE_AGENT_ZENOH_RUNTIME), unless ZENOH_RUNTIME is set already (the user's wins)."""
-    return _with_one_zenoh_runtime(env, inherited) if len(ids) == 1 else env
+    from agent.bus import ONE_AGENT_ZENOH_RUNTIME  # not at import: agent.bus loads Zenoh
+
+    return _with_zenoh_runtime(env, ONE_AGENT_ZENOH_RUNTIME, inherited) if len(ids) == 1 else env
 
 
-def router_environment(env: dict[str, str], inherited: dict[str, str] | None = None) -> dict[str, str]:
+# The launcher's router runs Zenoh's runtimes handed over to one; with up to this many agent sessions on one worker
+# thread, above it on two. At 64 vehicles with an agent process each, a router of one worker stalled in 8 of 9 runs
+# (twenty-fifth pass: ~5 % of a core, every state ~100 ms old, the bare Zenoh pair's one-way p50 ~80 ms), and with
+# two workers none of 4 did; at 32 one worker took ~4 points less than two, with every state on time in dozens of
+# runs since the twentieth pass (docs/PERFORMANCE.md, "Scale"). Likely Zenoh's blocking push into a full tx queue
+# holding the only worker that drains it (eclipse-zenoh/zenoh#1876); not proven here.
+ROUTER_ONE_WORKER_SESSIONS = 32
+
+
+def router_environment(env: dict[str, str], agent_sessions: int, inherited: dict[str, str] | None = None
+                       ) -> dict[str, str]:
     """The variables the launcher's own router (`--router`, `--secure`) is given on top of this process's environment:
-    `env`, and Zenoh's runtimes handed over to one, of one worker thread (agent.bus.ONE_AGENT_ZENOH_RUNTIME), unless
-    ZENOH_RUNTIME is set already. That router shares this one machine with every vehicle's processes, and so it
-    routes a 32 @ 50 Hz fleet for ~14 % of a core instead of ~19 % (docs/PERFORMANCE.md, twentieth pass). A fleet
-    router on a machine of its own (`formation router`, deploy/formation-router.service) keeps Zenoh's worker
-    threads."""
-    return _with_one_zenoh_runtime(env, inherited)
+    `env`, and Zenoh's runtimes handed over to one, unless ZENOH_RUNTIME is set already: of one worker thread
+    (agent.bus.ONE_AGENT_ZENOH_RUNTIME) for up to ROUTER_ONE_WORKER_SESSIONS agent processes, of two beyond. That
+    router shares this one machine with every vehicle's processes, and so it routes a 32 @ 50 Hz fleet for ~14 % of a
+    core instead of ~19 % (docs/PERFORMANCE.md, twentieth pass). A fleet router on a machine of its own (`formation
+    router`, deploy/formation-router.service) keeps Zenoh's worker threads."""
+    from agent.bus import ONE_AGENT_ZENOH_RUNTIME  # not at import: agent.bus loads Zenoh
+
+    runtime = ONE_AGENT_ZENOH_RUNTIME
+    if agent_sessions > ROUTER_ONE_WORKER_SESSIONS:
+        runtime = runtime[:-1] + ", net: (worker_threads: 2))"
+    return _with_zenoh_runtime(env, runtime, inherited)
 
 
-def _with_one_zenoh_runtime(env: dict[str, str], inherited: dict[str, str] | None) -> dict[str, str]:
-    """`env` with agent.bus.ONE_AGENT_ZENOH_RUNTIME, unless ZENOH_RUNTIME is in it or in `inherited` (default
-    os.environ) already: the user's wins."""
-    from agent.bus import ONE_AGENT_ZENOH_RUNTIME
-
+def _with_zenoh_runtime(env: dict[str, str], runtime: str, inherited: dict[str, str] | None) -> dict[str, str]:
+    """`env` with ZENOH_RUNTIME = `runtime`, unless ZENOH_RUNTIME is in it or in `inherited` (default os.environ)
+    already: the user's wins."""
     inherited = os.environ if inherited is None else inherited
     if "ZENOH_RUNTIME" in env or "ZENOH_RUNTIME" in inherited:
         return env
-    return {**env, "ZENOH_RUNTIME": ONE_AGENT_ZENOH_RUNTIME}
+    return {**env, "ZENOH_RUNTIME": runtime}
 
 
 def vehicle_cpus(ids: list[int], cpus: list[int]) -> frozenset[int] | None:
@@ -322,7 +337,9 @@ class MultiProcessFleet:
             argv = [py, "-m", "launcher.cli", "router", "--listen", router_endpoint(self.opts)]
         # Every sample of the fleet passes through it: on one machine with 2N vehicle processes it must not wait
         # behind them (docs/PERFORMANCE-HISTORY.md, fifth pass: 32 vehicles' state age p99 went from seconds to ~50 ms).
-        child = self.sup.spawn("router", argv, router_environment(env), nice=ROUTER_NICE)
+        sessions = len(agent_groups(self.sc.vehicles, self.opts.agents_per_process,
+                                    len(os.sched_getaffinity(0)) if self.opts.pin_cpus else 1))
+        child = self.sup.spawn("router", argv, router_environment(env, sessions), nice=ROUTER_NICE)
         self.children_by_role["router"].append(child)
         deadline = time.monotonic() + 10.0
         while time.monotonic() < deadline:

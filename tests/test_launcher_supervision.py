@@ -153,18 +153,51 @@ def test_an_agent_process_of_one_vehicle_runs_zenoh_on_one_thread_unless_told_ot
 
 
 def test_the_launchers_router_runs_zenoh_on_one_runtime_unless_told_otherwise():
-    """The router `formation launch --router` starts on this machine gets Zenoh's runtimes handed over to one; a
+    """The router `formation launch --router` starts on this machine gets Zenoh's runtimes handed over to one, of one
+    worker for up to ROUTER_ONE_WORKER_SESSIONS agent processes and of two beyond (one worker stalled at 64); a
     ZENOH_RUNTIME of the user's (inherited or handed down) is left as it is. bench.scale's shape test checks the
-    router process's threads."""
+    router process's threads, and the test below a router of two workers."""
     from agent.bus import ONE_AGENT_ZENOH_RUNTIME
-    from launcher.launch import router_environment
+    from launcher.launch import ROUTER_ONE_WORKER_SESSIONS, router_environment
 
     env = {"FORMATION_EPOCH": "1.0"}
-    assert router_environment(env, inherited={}) == {**env, "ZENOH_RUNTIME": ONE_AGENT_ZENOH_RUNTIME}
-    assert router_environment(env, inherited={"ZENOH_RUNTIME": "()"}) == env
-    mine = {**env, "ZENOH_RUNTIME": "(rx: (worker_threads: 3))"}
-    assert router_environment(mine, inherited={}) == mine
+    assert ROUTER_ONE_WORKER_SESSIONS == 32
+    for sessions in (1, 16, 32):
+        assert router_environment(env, sessions, inherited={}) == {**env, "ZENOH_RUNTIME": ONE_AGENT_ZENOH_RUNTIME}
+    for sessions in (33, 64):
+        two = router_environment(env, sessions, inherited={})["ZENOH_RUNTIME"]
+        assert two == ONE_AGENT_ZENOH_RUNTIME[:-1] + ", net: (worker_threads: 2))"
+    for sessions in (16, 64):
+        assert router_environment(env, sessions, inherited={"ZENOH_RUNTIME": "()"}) == env
+        mine = {**env, "ZENOH_RUNTIME": "(rx: (worker_threads: 3))"}
+        assert router_environment(mine, sessions, inherited={}) == mine
     assert env == {"FORMATION_EPOCH": "1.0"}
+
+
+@pytest.mark.parametrize(("sessions", "workers"), [(16, ["net-0"]), (64, ["net-0", "net-1"])])
+def test_a_router_for_many_agent_sessions_runs_two_zenoh_workers_of_one_runtime(tmp_path, sessions, workers):
+    """The values router_environment gives are ones Zenoh 1.10.2 takes: an idle router's threads are one runtime's
+    one worker for 16 agent processes, its two for 64, and no default pool's (Zenoh's own would run five)."""
+    from bench.scale import worker_threads
+    from launcher.launch import router_environment
+
+    env = {**os.environ, **router_environment({}, sessions, inherited={})}  # nobody connects: any free port
+    log = tmp_path / "router.log"
+    with open(log, "w") as out:
+        router = subprocess.Popen([sys.executable, "-m", "launcher.cli", "router", "--listen",
+                                   "tcp/127.0.0.1:0"], cwd=ROOT, env=env, stdout=out,
+                                  stderr=subprocess.STDOUT)
+    try:
+        assert wait_for(lambda: "router ready" in log.read_text() or router.poll() is not None, 20.0), log.read_text()
+        assert router.poll() is None, log.read_text()
+        assert worker_threads(router.pid) == workers
+    finally:
+        router.send_signal(signal.SIGINT)
+        try:
+            router.wait(10)
+        except subprocess.TimeoutExpired:
+            router.kill()
+            router.wait()
 
 
 def test_spawn_confines_a_child_and_all_its_threads_to_the_given_cpus(tmp_path):

@@ -254,11 +254,11 @@ def agent_environment(env: dict[str, str], ids: list[int], inherited: dict[str, 
 
 
 # The launcher's router runs Zenoh's runtimes handed over to one; with up to this many agent sessions on one worker
-# thread, above it on two. At 64 vehicles with an agent process each, a router of one worker stalled in 8 of 9 runs
-# (twenty-fifth pass: ~5 % of a core, every state ~100 ms old, the bare Zenoh pair's one-way p50 ~80 ms), and with
-# two workers none of 4 did; at 32 one worker took ~4 points less than two, with every state on time in dozens of
-# runs since the twentieth pass (docs/PERFORMANCE.md, "Scale"). Likely Zenoh's blocking push into a full tx queue
-# holding the only worker that drains it (eclipse-zenoh/zenoh#1876); not proven here.
+# thread, above it on two. With an agent process per vehicle, a router of one worker stalled in 8 of 9 runs at 64
+# and in 1 of 4 at 48 (twenty-fifth pass: ~5 % of a core, every state 65-100 ms old, the bare Zenoh pair's one-way
+# p50 54-80 ms), and with two workers none of 10 did; at 32 one worker took ~4 points less than two, with every
+# state on time in dozens of runs since the twentieth pass (docs/PERFORMANCE.md, "Scale"). Likely Zenoh's blocking
+# push into a full tx queue holding the only worker that drains it (eclipse-zenoh/zenoh#1876); not proven here.
 ROUTER_ONE_WORKER_SESSIONS = 32
 
 

@@ -173,9 +173,10 @@ def test_host_floor_without_a_compiler_says_so_in_one_line():
                           (2, "mesh", 1, 1, False, True, "python", "tcp"),
                           (2, "mesh", 2, 1, False, False, "aot", "unix")])
 def test_scale_shape(n, topology, sims_per_process, agents_per_process, pin, onboard, sim_kernel, link, tmp_path):
-    # CPU comes in 10 ms ticks: an onboard agent (~2.5 % of a core) gets ~2.5 of them in a 1 s window, and then
-    # none in about one run of twelve; in 3 s, ~7.5 (none about once in 2,000 runs)
-    duration = "3" if onboard else "1"
+    # /proc's CPU comes in whole 10 ms ticks, so a process that ran under 10 ms in the window can read 0: a leader
+    # agent (no parent) at 50 Hz took 0.7-1 % of a core on the twenty-fifth pass's quick host, and read 0.0 in a
+    # 1 s window of a CI run; in 3 s it runs >= 20 ms, as an onboard agent (~2.5 %) does in any window
+    duration = "3"
     # --sim-kernel aot builds the compiled kernel first when it is not there: here, into this test's directory
     r = _run("bench.scale", "--vehicles", str(n), "--rate", "50", "--duration", duration, "--error-s", "0.5",
              "--topology", topology, "--sims-per-process", str(sims_per_process),

@@ -337,8 +337,7 @@ class MultiProcessFleet:
             argv = [py, "-m", "launcher.cli", "router", "--listen", router_endpoint(self.opts)]
         # Every sample of the fleet passes through it: on one machine with 2N vehicle processes it must not wait
         # behind them (docs/PERFORMANCE-HISTORY.md, fifth pass: 32 vehicles' state age p99 went from seconds to ~50 ms).
-        sessions = len(agent_groups(self.sc.vehicles, self.opts.agents_per_process,
-                                    len(os.sched_getaffinity(0)) if self.opts.pin_cpus else 1))
+        sessions = len(agent_groups(self.sc.vehicles, self.opts.agents_per_process, len(self._pinned_cpus() or [1])))
         child = self.sup.spawn("router", argv, router_environment(env, sessions), nice=ROUTER_NICE)
         self.children_by_role["router"].append(child)
         deadline = time.monotonic() + 10.0
@@ -375,13 +374,17 @@ class MultiProcessFleet:
             + self._zenoh_args("recorder"), env))
         self._start_vehicles(py, scen, env, clock_args)
 
+    def _pinned_cpus(self) -> list[int] | None:
+        """--pin-cpus: the CPUs this launcher may use (its own affinity), which the processes are grouped by;
+        None without it."""
+        return sorted(os.sched_getaffinity(0)) if self.opts.pin_cpus else None
+
     def _start_vehicles(self, py: str, scen: str, env: dict, clock_args: list[str]) -> None:
         """The simulators (sims_per_process vehicles each) and the agents (agents_per_process each; one, as on
         the vehicles themselves, by default), on PX4 SITL's ports."""
         max_vid = max(self.sc.ids)
         ports = {v.id: mavlink_ports(v.id, max_vid, self.opts.port_offset) for v in self.sc.vehicles}
-        # --pin-cpus: the CPUs this launcher may use (its own affinity)
-        cpus = sorted(os.sched_getaffinity(0)) if self.opts.pin_cpus else None
+        cpus = self._pinned_cpus()
         for ids in sim_groups(self.sc.vehicles, self.opts.sims_per_process, len(cpus) if cpus else 1):
             child = self.sup.spawn(sim_process_name(ids), sim_argv(py, scen, ids, ports) + clock_args, env,
                                    cpus=cpus and vehicle_cpus(ids, cpus))
